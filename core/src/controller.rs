@@ -1,0 +1,807 @@
+//! The controller: supervisor state machine, control law, latency compensation and limits.
+//!
+//! Call order, per tick of the edge's fixed-rate loop:
+//! 1. feed every input that arrived since the last tick: [`Controller::handle_estimate`],
+//!    [`Controller::handle_robot_state`], [`Controller::handle_operator`] (any order; each
+//!    takes the edge's monotonic `now`);
+//! 2. call [`Controller::handle_tick`] with `now` and send the returned command;
+//! 3. drain [`Controller::poll_event`] until it returns `None`.
+//!
+//! Each call does a bounded amount of work (at most one pass over the
+//! [`HISTORY_CAPACITY`](crate::history::HISTORY_CAPACITY) poses) and never allocates.
+
+use crate::deform::{Axis, Deformation, PerAxis, PoseVec};
+use crate::filter::ErrorFilter;
+use crate::history::PoseHistory;
+use crate::limits::{Twist, limit_acceleration, limit_speed};
+use crate::params::{ParamError, Params};
+use crate::time::{Duration, Instant};
+use core::fmt;
+use heapless::Deque;
+use nalgebra::{Isometry3, Vector3};
+use serde::{Deserialize, Serialize};
+
+/// Capacity of the event queue. When it is full, new events are dropped and counted in
+/// [`Stats::events_dropped`]; drain it every tick.
+pub const EVENT_CAPACITY: usize = 32;
+
+/// Largest plausible magnitude of a robot pose component (metres, radians); anything larger is
+/// treated like a NaN. UR's registers hold at most ±3.2767 m and ±32.767 rad.
+pub const PLAUSIBLE_POSE_LIMIT: f64 = 100.0;
+
+/// A deformation estimate from the perception node.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Estimate {
+    /// When its depth frame was captured (not when it was computed).
+    pub captured: Instant,
+    /// The ensemble mean.
+    pub value: Deformation,
+    /// The ensemble standard deviation per parameter (zero for a single model).
+    pub spread: PerAxis,
+}
+
+/// What the robot reports.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RobotState {
+    /// When the controller's registers were read.
+    pub measured: Instant,
+    /// The flange pose in the UR base frame.
+    pub flange: PoseVec,
+    /// Robot mode is "running" (UR robot mode 7).
+    pub running: bool,
+    /// The controller reports a protective stop.
+    pub protective_stop: bool,
+    /// The controller reports an emergency stop.
+    pub emergency_stop: bool,
+}
+
+/// An operator command.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Operator {
+    /// Disabled → Following (or Holding until a fresh, confident estimate arrives).
+    Enable,
+    /// Following/Holding → Disabled: a controlled stop; a later enable resumes.
+    Disable,
+    /// A software stop button: latches [`FaultCause::OperatorStop`], so resuming needs a reset
+    /// and an enable.
+    Stop,
+    /// Fault → Disabled, refused while the fault's cause persists.
+    Reset,
+    /// Change the rest deformation; refused outside the envelope.
+    SetReference(Deformation),
+}
+
+/// The supervisor's mode.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Mode {
+    /// Commands decay to zero; the initial mode.
+    Disabled,
+    /// The control law drives the robot.
+    Following,
+    /// Commands decay to zero and the controller resumes by itself once estimates are fresh
+    /// and confident again.
+    Holding,
+    /// Commands decay to zero (or drop to zero at once where the robot has already stopped);
+    /// latched until an operator reset.
+    Fault,
+}
+
+/// Why a fault latched.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FaultCause {
+    /// The robot reports an emergency stop.
+    EmergencyStop,
+    /// The robot reports a protective stop.
+    ProtectiveStop,
+    /// The robot is not in running mode.
+    RobotNotRunning,
+    /// A robot pose was NaN, infinite or implausibly large.
+    RobotStateInvalid,
+    /// No robot state for longer than `watchdog.robot_state_timeout_us`.
+    RobotStateTimeout,
+    /// An estimate value or spread was NaN or infinite.
+    EstimateNonFinite,
+    /// An estimate left the envelope on this axis: the model is extrapolating.
+    EstimateOutsideEnvelope(Axis),
+    /// No fresh estimate for longer than `watchdog.fault_after_us`.
+    EstimateTimeout,
+    /// The operator pressed stop.
+    OperatorStop,
+    /// The computed command was not finite (a defect; never seen in the property tests).
+    NonFiniteCommand,
+}
+
+impl FaultCause {
+    /// Whether the robot has already stopped by itself, so the command drops to zero at once
+    /// instead of ramping down (a ramp would make the robot lurch when it is released).
+    pub const fn is_immediate(self) -> bool {
+        matches!(
+            self,
+            FaultCause::EmergencyStop | FaultCause::ProtectiveStop | FaultCause::RobotNotRunning
+        )
+    }
+
+    /// Stable numeric code, used in [`StatusCode::code`].
+    pub const fn code(self) -> u16 {
+        match self {
+            FaultCause::EmergencyStop => 1,
+            FaultCause::ProtectiveStop => 2,
+            FaultCause::RobotNotRunning => 3,
+            FaultCause::RobotStateInvalid => 4,
+            FaultCause::RobotStateTimeout => 5,
+            FaultCause::EstimateNonFinite => 6,
+            FaultCause::EstimateTimeout => 7,
+            FaultCause::OperatorStop => 8,
+            FaultCause::NonFiniteCommand => 9,
+            FaultCause::EstimateOutsideEnvelope(a) => 10 + a as u16,
+        }
+    }
+}
+
+impl fmt::Display for FaultCause {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            FaultCause::EmergencyStop => f.write_str("robot reports an emergency stop"),
+            FaultCause::ProtectiveStop => f.write_str("robot reports a protective stop"),
+            FaultCause::RobotNotRunning => f.write_str("robot is not in running mode"),
+            FaultCause::RobotStateInvalid => f.write_str("robot pose is NaN, infinite or implausible"),
+            FaultCause::RobotStateTimeout => f.write_str("robot state is too old"),
+            FaultCause::EstimateNonFinite => f.write_str("estimate is NaN or infinite"),
+            FaultCause::EstimateOutsideEnvelope(a) => write!(f, "estimate outside the envelope on {a}"),
+            FaultCause::EstimateTimeout => f.write_str("no fresh estimate within fault_after"),
+            FaultCause::OperatorStop => f.write_str("operator stop"),
+            FaultCause::NonFiniteCommand => f.write_str("computed command was not finite"),
+        }
+    }
+}
+
+/// Why the controller holds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HoldReason {
+    /// No usable estimate yet.
+    NoEstimate,
+    /// The newest estimate is older than `watchdog.hold_after_us`.
+    StaleEstimate,
+    /// The ensemble spread on this axis exceeds `max_spread`.
+    LowConfidence(Axis),
+}
+
+/// What governs the command this tick, like MoveIt Servo's status code.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StatusCode {
+    /// Following, no limit active.
+    Following,
+    /// Following, every axis inside its dead band: commanding rest.
+    DeadBand,
+    /// Following, the twist was scaled down to the speed limits.
+    SpeedLimited,
+    /// Following, the change of command was limited by the acceleration limits.
+    AccelerationLimited,
+    /// Disabled.
+    Disabled,
+    /// Holding, and why.
+    Holding(HoldReason),
+    /// Fault, and its cause.
+    Fault(FaultCause),
+}
+
+impl StatusCode {
+    /// Stable numeric code: 0–3 following, 10 disabled, 20–29 holding, 100+ fault.
+    pub const fn code(self) -> u16 {
+        match self {
+            StatusCode::Following => 0,
+            StatusCode::DeadBand => 1,
+            StatusCode::SpeedLimited => 2,
+            StatusCode::AccelerationLimited => 3,
+            StatusCode::Disabled => 10,
+            StatusCode::Holding(HoldReason::NoEstimate) => 20,
+            StatusCode::Holding(HoldReason::StaleEstimate) => 21,
+            StatusCode::Holding(HoldReason::LowConfidence(a)) => 22 + a as u16,
+            StatusCode::Fault(c) => 100 + c.code(),
+        }
+    }
+}
+
+/// Which limits shaped this tick's command.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ActiveLimits {
+    /// The desired twist was scaled to the speed limits.
+    pub speed: bool,
+    /// The change of command was limited by the acceleration limits.
+    pub acceleration: bool,
+    /// Bit `i` set: axis `i` of `[x, y, z, ry, rz]` inside its dead band.
+    pub dead_band: u8,
+    /// The command dropped to zero at once because the robot has stopped by itself.
+    pub immediate_stop: bool,
+}
+
+/// The result of one tick.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TickOutput {
+    /// The flange twist to send, in the UR base frame.
+    pub command: Twist,
+    /// The supervisor's mode after this tick.
+    pub mode: Mode,
+    /// What governs the command.
+    pub status: StatusCode,
+    /// Which limits were active.
+    pub limits: ActiveLimits,
+    /// Age of the newest usable estimate, from its capture instant.
+    pub estimate_age: Option<Duration>,
+    /// The newest estimate expressed in the robot's current frame (latency compensated when
+    /// enabled).
+    pub deformation: Option<Deformation>,
+}
+
+/// Why an input was not used.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Rejection {
+    /// Stamped later than `now`.
+    FromFuture,
+    /// Not newer than the newest input of its kind already taken (out of order or duplicated).
+    OutOfOrder,
+    /// NaN or infinite values (or an implausible robot pose).
+    NonFinite,
+    /// Estimate outside the envelope on this axis.
+    OutsideEnvelope(Axis),
+    /// Latency compensation is on and no robot pose covers the capture instant.
+    NoRobotPose,
+}
+
+/// Something that happened, for logs and the monitor.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Event {
+    /// The mode changed.
+    ModeChanged {
+        /// When.
+        at: Instant,
+        /// Previous mode.
+        from: Mode,
+        /// New mode.
+        to: Mode,
+    },
+    /// A fault latched.
+    FaultLatched {
+        /// When.
+        at: Instant,
+        /// Why.
+        cause: FaultCause,
+    },
+    /// An operator reset cleared the fault.
+    FaultCleared {
+        /// When.
+        at: Instant,
+        /// The cause that was latched.
+        cause: FaultCause,
+    },
+    /// An operator reset was refused because the cause persists.
+    ResetRefused {
+        /// When.
+        at: Instant,
+        /// The cause that persists.
+        cause: FaultCause,
+    },
+    /// An operator enable was refused.
+    EnableRefused {
+        /// When.
+        at: Instant,
+        /// The condition that forbids it (the latched fault, when in Fault).
+        cause: FaultCause,
+    },
+    /// An estimate was not used.
+    EstimateRejected {
+        /// When.
+        at: Instant,
+        /// Why.
+        reason: Rejection,
+    },
+    /// A robot state was not used.
+    RobotStateRejected {
+        /// When.
+        at: Instant,
+        /// Why.
+        reason: Rejection,
+    },
+    /// The reference changed.
+    ReferenceChanged {
+        /// When.
+        at: Instant,
+        /// The new reference.
+        reference: Deformation,
+    },
+    /// A new reference was refused: not finite or outside the envelope on this axis.
+    ReferenceRefused {
+        /// When.
+        at: Instant,
+        /// The first offending axis.
+        axis: Axis,
+    },
+}
+
+/// Counters since construction.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Stats {
+    /// Estimates taken.
+    pub estimates_accepted: u64,
+    /// Estimates not used (any [`Rejection`]).
+    pub estimates_rejected: u64,
+    /// Robot states not used.
+    pub robot_states_rejected: u64,
+    /// Events dropped because the queue was full.
+    pub events_dropped: u64,
+    /// Ticks run.
+    pub ticks: u64,
+}
+
+#[derive(Clone, Copy, Debug)]
+struct RobotFlags {
+    measured: Instant,
+    running: bool,
+    protective_stop: bool,
+    emergency_stop: bool,
+}
+
+#[derive(Clone, Copy, Debug)]
+struct HeldEstimate {
+    captured: Instant,
+    value: Deformation,
+    spread: PerAxis,
+    /// Pose of H in base at capture (`T_B^R(captured) · T_R^H`), when compensating.
+    anchor: Option<Isometry3<f64>>,
+}
+
+/// The control core. See the module docs for the call order.
+#[derive(Clone, Debug)]
+pub struct Controller {
+    params: Params,
+    flange_to_r: Isometry3<f64>,
+    mode: Mode,
+    fault: Option<FaultCause>,
+    enabled_at: Instant,
+    last_tick: Option<Instant>,
+    command: Twist,
+    filter: ErrorFilter,
+    history: PoseHistory,
+    robot: Option<RobotFlags>,
+    robot_pose: Option<Isometry3<f64>>,
+    robot_invalid: bool,
+    last_estimate_captured: Option<Instant>,
+    estimate_problem: Option<FaultCause>,
+    estimate: Option<HeldEstimate>,
+    events: Deque<Event, EVENT_CAPACITY>,
+    stats: Stats,
+}
+
+fn plausible(p: &PoseVec) -> bool {
+    p.is_finite()
+        && p.translation
+            .iter()
+            .chain(&p.rotation_vector)
+            .all(|v| libm::fabs(*v) <= PLAUSIBLE_POSE_LIMIT)
+}
+
+impl Controller {
+    /// A controller in [`Mode::Disabled`], after [`Params::validate`].
+    pub fn new(params: Params) -> Result<Self, ParamError> {
+        params.validate()?;
+        Ok(Controller {
+            params,
+            flange_to_r: params.flange_to_r.to_isometry(),
+            mode: Mode::Disabled,
+            fault: None,
+            enabled_at: Instant::ZERO,
+            last_tick: None,
+            command: Twist::ZERO,
+            filter: ErrorFilter::new(&params.filter, params.control_period_us.as_secs_f64()),
+            history: PoseHistory::new(),
+            robot: None,
+            robot_pose: None,
+            robot_invalid: false,
+            last_estimate_captured: None,
+            estimate_problem: None,
+            estimate: None,
+            events: Deque::new(),
+            stats: Stats::default(),
+        })
+    }
+
+    /// The parameters in force.
+    pub fn params(&self) -> &Params {
+        &self.params
+    }
+
+    /// The current mode.
+    pub fn mode(&self) -> Mode {
+        self.mode
+    }
+
+    /// The latched fault, if in [`Mode::Fault`].
+    pub fn fault(&self) -> Option<FaultCause> {
+        self.fault
+    }
+
+    /// The reference deformation in force.
+    pub fn reference(&self) -> Deformation {
+        self.params.reference
+    }
+
+    /// The last command returned by [`Controller::handle_tick`].
+    pub fn last_command(&self) -> Twist {
+        self.command
+    }
+
+    /// Counters.
+    pub fn stats(&self) -> Stats {
+        self.stats
+    }
+
+    /// The next event, oldest first.
+    pub fn poll_event(&mut self) -> Option<Event> {
+        self.events.pop_front()
+    }
+
+    fn push_event(&mut self, e: Event) {
+        if self.events.push_back(e).is_err() {
+            self.stats.events_dropped += 1;
+        }
+    }
+
+    fn active(&self) -> bool {
+        matches!(self.mode, Mode::Following | Mode::Holding)
+    }
+
+    fn set_mode(&mut self, at: Instant, to: Mode) {
+        if self.mode != to {
+            let from = self.mode;
+            self.mode = to;
+            if to != Mode::Following {
+                self.filter.reset();
+            }
+            self.push_event(Event::ModeChanged { at, from, to });
+        }
+    }
+
+    fn latch(&mut self, at: Instant, cause: FaultCause) {
+        if self.mode == Mode::Fault {
+            return;
+        }
+        self.fault = Some(cause);
+        self.push_event(Event::FaultLatched { at, cause });
+        self.set_mode(at, Mode::Fault);
+    }
+
+    /// The robot has stopped by itself (or is about to): the command goes to zero at once.
+    fn robot_halted(&self) -> bool {
+        self.robot.is_some_and(|r| r.emergency_stop || r.protective_stop || !r.running)
+    }
+
+    /// The first robot condition that forbids motion, if any.
+    fn robot_cause(&self, now: Instant) -> Option<FaultCause> {
+        let Some(r) = self.robot else {
+            return Some(FaultCause::RobotStateTimeout);
+        };
+        if r.emergency_stop {
+            Some(FaultCause::EmergencyStop)
+        } else if r.protective_stop {
+            Some(FaultCause::ProtectiveStop)
+        } else if !r.running {
+            Some(FaultCause::RobotNotRunning)
+        } else if self.robot_invalid {
+            Some(FaultCause::RobotStateInvalid)
+        } else if now
+            .checked_duration_since(r.measured)
+            .is_none_or(|age| age > self.params.watchdog.robot_state_timeout_us)
+        {
+            Some(FaultCause::RobotStateTimeout)
+        } else {
+            None
+        }
+    }
+
+    fn estimate_age(&self, now: Instant) -> Option<Duration> {
+        // An estimate stamped after `now` (the tick's clock lags a handle's) counts as stale.
+        self.estimate
+            .map(|e| now.checked_duration_since(e.captured).unwrap_or(Duration::MAX))
+    }
+
+    /// No fresh estimate within `fault_after` of the later of its capture and the enable.
+    fn estimate_timed_out(&self, now: Instant) -> bool {
+        let since = match self.estimate {
+            Some(e) if e.captured > self.enabled_at => e.captured,
+            _ => self.enabled_at,
+        };
+        now.checked_duration_since(since)
+            .is_none_or(|age| age > self.params.watchdog.fault_after_us)
+    }
+
+    fn hold_reason(&self, now: Instant) -> Option<HoldReason> {
+        let (Some(e), Some(age)) = (self.estimate, self.estimate_age(now)) else {
+            return Some(HoldReason::NoEstimate);
+        };
+        if age > self.params.watchdog.hold_after_us {
+            return Some(HoldReason::StaleEstimate);
+        }
+        Axis::ALL
+            .into_iter()
+            .find(|&a| e.spread.get(a) > self.params.max_spread.get(a))
+            .map(HoldReason::LowConfidence)
+    }
+
+    fn cause_persists(&self, cause: FaultCause, now: Instant) -> bool {
+        match cause {
+            FaultCause::EmergencyStop
+            | FaultCause::ProtectiveStop
+            | FaultCause::RobotNotRunning
+            | FaultCause::RobotStateInvalid
+            | FaultCause::RobotStateTimeout => self.robot_cause(now).is_some(),
+            FaultCause::EstimateNonFinite | FaultCause::EstimateOutsideEnvelope(_) => self.estimate_problem.is_some(),
+            FaultCause::EstimateTimeout => self.estimate_age(now).is_none_or(|age| age > self.params.watchdog.fault_after_us),
+            FaultCause::OperatorStop | FaultCause::NonFiniteCommand => false,
+        }
+    }
+
+    fn reject_estimate(&mut self, at: Instant, reason: Rejection) {
+        self.stats.estimates_rejected += 1;
+        self.push_event(Event::EstimateRejected { at, reason });
+    }
+
+    fn estimate_problem(&mut self, now: Instant, cause: FaultCause, reason: Rejection) {
+        self.estimate_problem = Some(cause);
+        self.reject_estimate(now, reason);
+        if self.active() {
+            self.latch(now, cause);
+        }
+    }
+
+    /// Takes a new estimate. `now` is the edge's monotonic clock on arrival.
+    ///
+    /// Rejected (and counted) when stamped in the future or not newer than the newest estimate
+    /// seen. A NaN/infinite value or spread, or a value outside the envelope, latches a fault
+    /// while following or holding (and forbids enabling otherwise) until a valid one arrives.
+    pub fn handle_estimate(&mut self, now: Instant, est: Estimate) {
+        if est.captured > now {
+            return self.reject_estimate(now, Rejection::FromFuture);
+        }
+        if self.last_estimate_captured.is_some_and(|last| est.captured <= last) {
+            return self.reject_estimate(now, Rejection::OutOfOrder);
+        }
+        self.last_estimate_captured = Some(est.captured);
+        if !est.value.is_finite() || !est.spread.is_finite() {
+            return self.estimate_problem(now, FaultCause::EstimateNonFinite, Rejection::NonFinite);
+        }
+        if let Some(axis) = self.params.envelope.first_outside(&est.value) {
+            return self.estimate_problem(now, FaultCause::EstimateOutsideEnvelope(axis), Rejection::OutsideEnvelope(axis));
+        }
+        self.estimate_problem = None;
+        let anchor = if self.params.latency_compensation {
+            let Some(flange) = self.history.pose_at(est.captured) else {
+                return self.reject_estimate(now, Rejection::NoRobotPose);
+            };
+            Some(flange * self.flange_to_r * est.value.to_pose())
+        } else {
+            None
+        };
+        self.stats.estimates_accepted += 1;
+        self.estimate = Some(HeldEstimate {
+            captured: est.captured,
+            value: est.value,
+            spread: est.spread,
+            anchor,
+        });
+    }
+
+    /// Takes a new robot state. `now` is the edge's monotonic clock on arrival.
+    ///
+    /// Rejected when stamped in the future or not newer than the newest state seen. Stop flags
+    /// and a NaN or implausible pose latch a fault while following or holding.
+    pub fn handle_robot_state(&mut self, now: Instant, s: RobotState) {
+        let reject = |c: &mut Self, reason| {
+            c.stats.robot_states_rejected += 1;
+            c.push_event(Event::RobotStateRejected { at: now, reason });
+        };
+        if s.measured > now {
+            return reject(self, Rejection::FromFuture);
+        }
+        if self.robot.is_some_and(|r| s.measured <= r.measured) {
+            return reject(self, Rejection::OutOfOrder);
+        }
+        self.robot = Some(RobotFlags {
+            measured: s.measured,
+            running: s.running,
+            protective_stop: s.protective_stop,
+            emergency_stop: s.emergency_stop,
+        });
+        let pose = s.flange.to_isometry();
+        let pose_ok = plausible(&s.flange) && pose.rotation.coords.iter().all(|v| v.is_finite());
+        self.robot_invalid = !pose_ok;
+        if pose_ok {
+            self.robot_pose = Some(pose);
+            self.history.push(s.measured, pose);
+        } else {
+            reject(self, Rejection::NonFinite);
+        }
+        if self.active()
+            && let Some(cause) = self.robot_cause(now).filter(|c| *c != FaultCause::RobotStateTimeout)
+        {
+            self.latch(now, cause);
+        }
+    }
+
+    /// Takes an operator command.
+    pub fn handle_operator(&mut self, now: Instant, op: Operator) {
+        match op {
+            Operator::Enable => match self.mode {
+                Mode::Fault => {
+                    let cause = self.fault.unwrap_or(FaultCause::OperatorStop);
+                    self.push_event(Event::EnableRefused { at: now, cause });
+                }
+                Mode::Disabled => {
+                    if let Some(cause) = self.robot_cause(now).or(self.estimate_problem) {
+                        self.push_event(Event::EnableRefused { at: now, cause });
+                    } else {
+                        self.enabled_at = now;
+                        let to = if self.hold_reason(now).is_some() {
+                            Mode::Holding
+                        } else {
+                            Mode::Following
+                        };
+                        self.set_mode(now, to);
+                    }
+                }
+                Mode::Following | Mode::Holding => {}
+            },
+            Operator::Disable => {
+                if self.active() {
+                    self.set_mode(now, Mode::Disabled);
+                }
+            }
+            Operator::Stop => self.latch(now, FaultCause::OperatorStop),
+            Operator::Reset => {
+                if let (Mode::Fault, Some(cause)) = (self.mode, self.fault) {
+                    if self.cause_persists(cause, now) {
+                        self.push_event(Event::ResetRefused { at: now, cause });
+                    } else {
+                        self.fault = None;
+                        self.push_event(Event::FaultCleared { at: now, cause });
+                        self.set_mode(now, Mode::Disabled);
+                    }
+                }
+            }
+            Operator::SetReference(d) => match self.params.envelope.first_outside(&d) {
+                Some(axis) => self.push_event(Event::ReferenceRefused { at: now, axis }),
+                None => {
+                    self.params.reference = d;
+                    self.push_event(Event::ReferenceChanged { at: now, reference: d });
+                }
+            },
+        }
+    }
+
+    /// The newest estimate expressed in the robot's current grasp frame.
+    fn current_deformation(&self) -> Option<Deformation> {
+        let e = self.estimate?;
+        match (e.anchor, self.robot_pose) {
+            (Some(anchor), Some(flange)) => Some(Deformation::from_pose(&((flange * self.flange_to_r).inverse() * anchor)).0),
+            _ => Some(e.value),
+        }
+    }
+
+    /// The control law: filtered, dead-banded, proportional; returns the desired flange twist in
+    /// base and the dead-band mask.
+    fn control_law(&mut self, d: &Deformation, dt_s: f64) -> (Twist, u8) {
+        let p = &self.params;
+        let e = self.filter.update(d.minus(&p.reference).to_array(), dt_s);
+        let (gains, bands) = (p.gains.to_array(), p.dead_band.to_array());
+        let mut mask = 0u8;
+        let v: [f64; 5] = core::array::from_fn(|i| {
+            let excess = libm::fabs(e[i]) - bands[i];
+            if excess <= 0.0 {
+                mask |= 1 << i;
+                0.0
+            } else {
+                gains[i] * libm::copysign(excess, e[i])
+            }
+        });
+        let Some(flange) = self.robot_pose else {
+            return (Twist::ZERO, mask);
+        };
+        let r_in_base = flange.rotation * self.flange_to_r.rotation;
+        let linear_r = r_in_base * Vector3::new(v[0], v[1], v[2]);
+        let angular = r_in_base * Vector3::new(0.0, v[3], v[4]);
+        // R moves with `linear_r`; the flange, `lever` away from it, moves with v − ω × lever.
+        let lever = flange.rotation * self.flange_to_r.translation.vector;
+        let linear = linear_r - angular.cross(&lever);
+        (
+            Twist {
+                linear: linear.into(),
+                angular: angular.into(),
+            },
+            mask,
+        )
+    }
+
+    /// Runs one control cycle at `now` and returns the command to send.
+    ///
+    /// The command is finite, within every speed limit, and differs from the previous one by
+    /// at most the acceleration limits times the time since the previous tick, except that it
+    /// drops to zero at once when the robot reports a stop or leaves running mode.
+    pub fn handle_tick(&mut self, now: Instant) -> TickOutput {
+        self.stats.ticks += 1;
+        let dt_s = self.last_tick.map_or(0.0, |t| now.saturating_duration_since(t).as_secs_f64());
+        if self.last_tick.is_none_or(|t| now > t) {
+            self.last_tick = Some(now);
+        }
+
+        if self.active() {
+            let cause = self
+                .robot_cause(now)
+                .or(self.estimate_problem)
+                .or(self.estimate_timed_out(now).then_some(FaultCause::EstimateTimeout));
+            if let Some(cause) = cause {
+                self.latch(now, cause);
+            } else {
+                let to = if self.hold_reason(now).is_some() {
+                    Mode::Holding
+                } else {
+                    Mode::Following
+                };
+                self.set_mode(now, to);
+            }
+        }
+
+        let mut limits = ActiveLimits::default();
+        let deformation = self.current_deformation();
+        let desired = match (self.mode, deformation) {
+            (Mode::Following, Some(d)) => {
+                let (t, mask) = self.control_law(&d, dt_s);
+                limits.dead_band = mask;
+                t
+            }
+            _ => Twist::ZERO,
+        };
+
+        let command = if self.robot_halted() {
+            limits.immediate_stop = !self.command.is_zero();
+            Twist::ZERO
+        } else {
+            let (capped, speed) = limit_speed(&desired, &self.params.limits);
+            let (out, accel) = limit_acceleration(&self.command, &capped, dt_s, &self.params.limits);
+            limits.speed = speed;
+            limits.acceleration = accel;
+            if out.is_finite() {
+                out
+            } else {
+                // Defence in depth: never emit a NaN. Hold the last (finite) command and fault,
+                // so the next ticks ramp it down.
+                self.latch(now, FaultCause::NonFiniteCommand);
+                self.command
+            }
+        };
+        self.command = command;
+
+        let status = match self.mode {
+            Mode::Fault => StatusCode::Fault(self.fault.unwrap_or(FaultCause::OperatorStop)),
+            Mode::Disabled => StatusCode::Disabled,
+            Mode::Holding => StatusCode::Holding(self.hold_reason(now).unwrap_or(HoldReason::StaleEstimate)),
+            Mode::Following if limits.acceleration => StatusCode::AccelerationLimited,
+            Mode::Following if limits.speed => StatusCode::SpeedLimited,
+            Mode::Following if limits.dead_band == 0b1_1111 => StatusCode::DeadBand,
+            Mode::Following => StatusCode::Following,
+        };
+        TickOutput {
+            command,
+            mode: self.mode,
+            status,
+            limits,
+            estimate_age: self.estimate_age(now),
+            deformation,
+        }
+    }
+}

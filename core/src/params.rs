@@ -1,0 +1,354 @@
+//! The core's parameters: one struct, serde for TOML at the edges, and [`Params::validate`].
+
+use crate::deform::{Axis, Deformation, PerAxis, PoseVec};
+use crate::time::Duration;
+use core::fmt;
+use serde::{Deserialize, Serialize};
+
+/// How the error signal is smoothed before the dead band and the gains.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FilterKind {
+    /// No smoothing.
+    None,
+    /// First-order low-pass, exact for the measured tick interval.
+    FirstOrder,
+    /// Second-order Butterworth low-pass (bilinear transform, pre-warped), designed for the
+    /// nominal `control_period_us`; as MoveIt Servo's smoothing, it assumes a fixed rate.
+    Butterworth2,
+}
+
+/// Input smoothing.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FilterParams {
+    /// Which filter.
+    pub kind: FilterKind,
+    /// Cut-off frequency, Hz.
+    pub cutoff_hz: f64,
+}
+
+impl Default for FilterParams {
+    fn default() -> Self {
+        FilterParams {
+            kind: FilterKind::FirstOrder,
+            cutoff_hz: 3.0,
+        }
+    }
+}
+
+/// Speed and acceleration limits on the commanded base-frame twist of the flange.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LimitParams {
+    /// Norm of the linear velocity, m/s.
+    pub linear_speed: f64,
+    /// Each base-frame component `[vx, vy, vz]` of the linear velocity, m/s.
+    pub linear_speed_per_axis: [f64; 3],
+    /// Norm of the angular velocity, rad/s.
+    pub angular_speed: f64,
+    /// Each base-frame component `[wx, wy, wz]` of the angular velocity, rad/s.
+    pub angular_speed_per_axis: [f64; 3],
+    /// Norm of the change of linear velocity, m/s².
+    pub linear_acceleration: f64,
+    /// Norm of the change of angular velocity, rad/s².
+    pub angular_acceleration: f64,
+}
+
+impl Default for LimitParams {
+    fn default() -> Self {
+        LimitParams {
+            // ISO 10218-1 reduced speed.
+            linear_speed: 0.25,
+            linear_speed_per_axis: [0.25; 3],
+            angular_speed: 0.5,
+            angular_speed_per_axis: [0.5; 3],
+            linear_acceleration: 0.5,
+            angular_acceleration: 1.0,
+        }
+    }
+}
+
+impl LimitParams {
+    /// The longest controlled stop from any admissible command, in seconds:
+    /// `max(linear_speed / linear_acceleration, angular_speed / angular_acceleration)`.
+    pub fn stop_time_s(&self) -> f64 {
+        let lin = self.linear_speed / self.linear_acceleration;
+        let ang = self.angular_speed / self.angular_acceleration;
+        if lin > ang { lin } else { ang }
+    }
+}
+
+/// The range of deformations the model was trained on, plus margin.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Envelope {
+    /// Lower bound per parameter.
+    pub min: Deformation,
+    /// Upper bound per parameter.
+    pub max: Deformation,
+}
+
+impl Default for Envelope {
+    /// The paper's 90×60 cm dataset (reference ± 0.105 m, ± 20°) with 0.015 m and 2° margin.
+    fn default() -> Self {
+        let a = 22.0f64.to_radians();
+        Envelope {
+            min: Deformation::new(-0.12, 0.48, -0.12, -a, -a),
+            max: Deformation::new(0.12, 0.72, 0.12, a, a),
+        }
+    }
+}
+
+impl Envelope {
+    /// The first parameter of `d` outside the envelope (NaN counts as outside).
+    pub fn first_outside(&self, d: &Deformation) -> Option<Axis> {
+        Axis::ALL.into_iter().find(|&a| {
+            let v = d.get(a);
+            !(v >= self.min.get(a) && v <= self.max.get(a))
+        })
+    }
+}
+
+/// Watchdog ages.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct WatchdogParams {
+    /// Estimate older than this (from its capture instant): hold, µs.
+    pub hold_after_us: Duration,
+    /// Estimate older than this: fault, µs.
+    pub fault_after_us: Duration,
+    /// Robot state older than this: fault, µs.
+    pub robot_state_timeout_us: Duration,
+}
+
+impl Default for WatchdogParams {
+    fn default() -> Self {
+        WatchdogParams {
+            hold_after_us: Duration::from_millis(250),
+            fault_after_us: Duration::from_millis(1000),
+            robot_state_timeout_us: Duration::from_millis(100),
+        }
+    }
+}
+
+/// All parameters of the control core.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Params {
+    /// Nominal tick period, µs (used to design the Butterworth filter).
+    pub control_period_us: Duration,
+    /// The rest deformation `d_ref` (the paper's 90×60 cm ply: `(0, 0.60, 0, 0, 0)`).
+    pub reference: Deformation,
+    /// Proportional gain per parameter, 1/s.
+    pub gains: PerAxis,
+    /// Soft dead band per parameter (m, rad): the band is subtracted, zero inside it.
+    pub dead_band: PerAxis,
+    /// Input smoothing.
+    pub filter: FilterParams,
+    /// Speed and acceleration limits.
+    pub limits: LimitParams,
+    /// The estimates the model can be trusted on.
+    pub envelope: Envelope,
+    /// Largest ensemble spread (standard deviation) per parameter before the robot holds.
+    pub max_spread: PerAxis,
+    /// Watchdog ages.
+    pub watchdog: WatchdogParams,
+    /// Express each estimate in the robot's current frame (undo the motion since capture).
+    pub latency_compensation: bool,
+    /// Pose of the grasp frame R in the flange frame.
+    pub flange_to_r: PoseVec,
+}
+
+impl Default for Params {
+    fn default() -> Self {
+        Params {
+            control_period_us: Duration::from_micros(8_000),
+            reference: Deformation::new(0.0, 0.60, 0.0, 0.0, 0.0),
+            gains: PerAxis::split(1.0, 1.0),
+            dead_band: PerAxis::split(0.03, 3.0f64.to_radians()),
+            filter: FilterParams::default(),
+            limits: LimitParams::default(),
+            envelope: Envelope::default(),
+            max_spread: PerAxis::split(0.03, 5.0f64.to_radians()),
+            watchdog: WatchdogParams::default(),
+            latency_compensation: true,
+            flange_to_r: PoseVec::IDENTITY,
+        }
+    }
+}
+
+/// A parameter that [`Params::validate`] refused: which one and why.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ParamError {
+    /// The parameter's key path, as in the TOML file (`limits.linear_speed`, `gains.ry`).
+    pub param: &'static str,
+    /// What is wrong with it.
+    pub problem: &'static str,
+}
+
+impl fmt::Display for ParamError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}: {}", self.param, self.problem)
+    }
+}
+
+impl core::error::Error for ParamError {}
+
+fn err(param: &'static str, problem: &'static str) -> Result<(), ParamError> {
+    Err(ParamError { param, problem })
+}
+
+fn positive(param: &'static str, v: f64) -> Result<(), ParamError> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        err(param, "must be a finite number greater than zero")
+    }
+}
+
+fn non_negative(param: &'static str, v: f64) -> Result<(), ParamError> {
+    if v.is_finite() && v >= 0.0 {
+        Ok(())
+    } else {
+        err(param, "must be a finite number, zero or greater")
+    }
+}
+
+/// Key paths of per-axis parameters, so errors name the axis.
+macro_rules! per_axis_names {
+    ($prefix:literal) => {
+        [
+            concat!($prefix, ".x"),
+            concat!($prefix, ".y"),
+            concat!($prefix, ".z"),
+            concat!($prefix, ".ry"),
+            concat!($prefix, ".rz"),
+        ]
+    };
+}
+
+fn each(names: [&'static str; 5], v: &[f64; 5], check: fn(&'static str, f64) -> Result<(), ParamError>) -> Result<(), ParamError> {
+    names.iter().zip(v).try_for_each(|(n, v)| check(n, *v))
+}
+
+impl Params {
+    /// Rejects inconsistent parameters with an error that names the first bad one.
+    pub fn validate(&self) -> Result<(), ParamError> {
+        if self.control_period_us.micros == 0 {
+            return err("control_period_us", "must be greater than zero");
+        }
+        each(per_axis_names!("gains"), &self.gains.to_array(), non_negative)?;
+        each(per_axis_names!("dead_band"), &self.dead_band.to_array(), non_negative)?;
+        each(per_axis_names!("max_spread"), &self.max_spread.to_array(), positive)?;
+
+        positive("filter.cutoff_hz", self.filter.cutoff_hz)?;
+        if self.filter.kind == FilterKind::Butterworth2 && self.filter.cutoff_hz >= 0.5 / self.control_period_us.as_secs_f64() {
+            return err(
+                "filter.cutoff_hz",
+                "must be below the Nyquist frequency 1 / (2 · control_period_us)",
+            );
+        }
+
+        let l = &self.limits;
+        positive("limits.linear_speed", l.linear_speed)?;
+        positive("limits.angular_speed", l.angular_speed)?;
+        positive("limits.linear_acceleration", l.linear_acceleration)?;
+        positive("limits.angular_acceleration", l.angular_acceleration)?;
+        let lin = [
+            "limits.linear_speed_per_axis[0]",
+            "limits.linear_speed_per_axis[1]",
+            "limits.linear_speed_per_axis[2]",
+        ];
+        let ang = [
+            "limits.angular_speed_per_axis[0]",
+            "limits.angular_speed_per_axis[1]",
+            "limits.angular_speed_per_axis[2]",
+        ];
+        lin.iter().zip(&l.linear_speed_per_axis).try_for_each(|(n, v)| positive(n, *v))?;
+        ang.iter().zip(&l.angular_speed_per_axis).try_for_each(|(n, v)| positive(n, *v))?;
+
+        let (mins, maxs) = (per_axis_names!("envelope.min"), per_axis_names!("envelope.max"));
+        let refs = per_axis_names!("reference");
+        for a in Axis::ALL {
+            let (lo, hi, r) = (self.envelope.min.get(a), self.envelope.max.get(a), self.reference.get(a));
+            if !lo.is_finite() {
+                return err(mins[a.index()], "must be finite");
+            }
+            if !hi.is_finite() {
+                return err(maxs[a.index()], "must be finite");
+            }
+            if lo >= hi {
+                return err(maxs[a.index()], "the envelope is empty: max must be greater than min");
+            }
+            if !(r >= lo && r <= hi) {
+                return err(refs[a.index()], "must be finite and inside the envelope");
+            }
+        }
+
+        let w = &self.watchdog;
+        if w.hold_after_us.micros == 0 {
+            return err("watchdog.hold_after_us", "must be greater than zero");
+        }
+        if w.hold_after_us > w.fault_after_us {
+            return err("watchdog.hold_after_us", "must not exceed watchdog.fault_after_us");
+        }
+        if w.robot_state_timeout_us.micros == 0 {
+            return err("watchdog.robot_state_timeout_us", "must be greater than zero");
+        }
+        if !self.flange_to_r.is_finite() {
+            return err("flange_to_r", "must be finite");
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_valid() {
+        assert_eq!(Params::default().validate(), Ok(()));
+    }
+
+    #[test]
+    fn inconsistent_values_are_named() {
+        let bad = |f: fn(&mut Params)| {
+            let mut p = Params::default();
+            f(&mut p);
+            p.validate().unwrap_err().param
+        };
+        assert_eq!(bad(|p| p.limits.linear_speed = -0.1), "limits.linear_speed");
+        assert_eq!(bad(|p| p.limits.angular_acceleration = f64::NAN), "limits.angular_acceleration");
+        assert_eq!(bad(|p| p.limits.linear_speed_per_axis[2] = 0.0), "limits.linear_speed_per_axis[2]");
+        assert_eq!(bad(|p| p.gains.ry = -1.0), "gains.ry");
+        assert_eq!(bad(|p| p.dead_band.z = f64::INFINITY), "dead_band.z");
+        assert_eq!(bad(|p| p.watchdog.hold_after_us = Duration::from_secs(2)), "watchdog.hold_after_us");
+        assert_eq!(bad(|p| p.envelope.max.x = p.envelope.min.x), "envelope.max.x");
+        assert_eq!(bad(|p| p.envelope.min.rz = 1.0), "envelope.max.rz");
+        assert_eq!(bad(|p| p.reference.y = 1.05), "reference.y");
+        assert_eq!(bad(|p| p.reference.z = f64::NAN), "reference.z");
+        assert_eq!(bad(|p| p.max_spread.x = 0.0), "max_spread.x");
+        assert_eq!(bad(|p| p.flange_to_r.translation[1] = f64::NAN), "flange_to_r");
+        assert_eq!(
+            bad(|p| {
+                p.filter.kind = FilterKind::Butterworth2;
+                p.filter.cutoff_hz = 70.0;
+            }),
+            "filter.cutoff_hz"
+        );
+        assert_eq!(bad(|p| p.control_period_us = Duration::ZERO), "control_period_us");
+    }
+
+    #[test]
+    fn error_message_names_parameter_and_problem() {
+        let e = ParamError {
+            param: "limits.linear_speed",
+            problem: "must be positive",
+        };
+        let mut buf = heapless::String::<64>::new();
+        core::fmt::write(&mut buf, format_args!("{e}")).unwrap();
+        assert_eq!(buf.as_str(), "limits.linear_speed: must be positive");
+    }
+}
