@@ -1,0 +1,483 @@
+//! Property tests: over arbitrary input sequences (estimates with NaN and infinities, random
+//! arrival times, out-of-order and duplicated stamps, random robot states and operator
+//! commands) and arbitrary valid limits, every tick's command is finite, within every speed
+//! limit, changes no faster than the acceleration limits allow, decays to exactly zero in
+//! Disabled and Fault, and is at rest within `hold_after + stop time (+ one tick)` of the last
+//! fresh estimate. And the same inputs give bit-identical outputs.
+#![allow(clippy::unwrap_used)]
+
+use plyfollow_core::{
+    Controller, Deformation, Duration, Estimate, Event, FaultCause, FilterKind, HoldReason, Instant, Mode, Operator, Params, PerAxis,
+    PoseVec, RobotState, StatusCode, TickOutput, Twist,
+};
+use proptest::prelude::*;
+use proptest::strategy::ValueTree;
+use proptest::test_runner::{Config, FileFailurePersistence, TestRng, TestRunner};
+
+/// Longest gap between two ticks in the generated sequences, µs.
+const MAX_TICK_GAP_US: u64 = 20_000;
+
+#[derive(Clone, Debug)]
+enum Input {
+    /// Advance the clock and tick.
+    Tick {
+        gap_us: u64,
+    },
+    /// An estimate captured `age_us` before now (negative: from the future).
+    Estimate {
+        age_us: i64,
+        value: [f64; 5],
+        spread: [f64; 5],
+    },
+    /// A robot state measured `age_us` before now.
+    Robot {
+        age_us: i64,
+        pose: [f64; 6],
+        running: bool,
+        protective_stop: bool,
+        emergency_stop: bool,
+    },
+    Operator(Operator),
+}
+
+fn special() -> impl Strategy<Value = f64> {
+    prop_oneof![
+        Just(f64::NAN),
+        Just(f64::INFINITY),
+        Just(f64::NEG_INFINITY),
+        Just(1e300),
+        Just(-1e300),
+        Just(f64::MAX)
+    ]
+}
+
+/// Mostly plausible values in `range`, sometimes a NaN, an infinity or a huge number.
+fn value(range: std::ops::Range<f64>) -> impl Strategy<Value = f64> {
+    prop_oneof![60 => range, 1 => special()]
+}
+
+fn deformation() -> impl Strategy<Value = [f64; 5]> {
+    // Mostly inside the default envelope (reference ± 0.12 m, ± 22°), sometimes outside.
+    let t = || prop_oneof![30 => -0.1..0.1f64, 1 => -0.3..0.3f64];
+    let r = || prop_oneof![30 => -0.35..0.35f64, 1 => -1.0..1.0f64];
+    (t(), t(), t(), r(), r()).prop_flat_map(|(x, y, z, ry, rz)| {
+        let exact = [x, 0.6 + y, z, ry, rz];
+        prop_oneof![40 => Just(exact), 1 => (0..5usize, special()).prop_map(move |(i, s)| { let mut v = exact; v[i] = s; v })]
+    })
+}
+
+fn operator() -> impl Strategy<Value = Operator> {
+    prop_oneof![
+        8 => Just(Operator::Enable),
+        1 => Just(Operator::Disable),
+        1 => Just(Operator::Stop),
+        4 => Just(Operator::Reset),
+        1 => deformation().prop_map(|d| Operator::SetReference(Deformation::from_array(d))),
+    ]
+}
+
+fn input() -> impl Strategy<Value = Input> {
+    let spread = prop_oneof![20 => proptest::array::uniform5(0.0..0.03f64), 1 => proptest::array::uniform5(value(0.0..1.0))];
+    let est_age = prop_oneof![20 => 20_000..150_000i64, 2 => 150_000..1_500_000i64, 1 => -20_000..0i64, 1 => Just(0i64)];
+    let robot_age = prop_oneof![20 => 0..8_000i64, 1 => 8_000..300_000i64, 1 => -5_000..0i64];
+    let pose = (
+        value(0.2..0.7),
+        value(-0.3..0.3),
+        value(0.3..0.7),
+        value(2.9..3.3),
+        value(-0.3..0.3),
+        value(-0.3..0.3),
+    )
+        .prop_map(|(a, b, c, d, e, f)| [a, b, c, d, e, f]);
+    let robot = (
+        robot_age,
+        pose,
+        proptest::bool::weighted(0.97),
+        proptest::bool::weighted(0.01),
+        proptest::bool::weighted(0.005),
+    )
+        .prop_map(|(age_us, pose, running, protective_stop, emergency_stop)| Input::Robot {
+            age_us,
+            pose,
+            running,
+            protective_stop,
+            emergency_stop,
+        });
+    prop_oneof![
+        40 => (1..=MAX_TICK_GAP_US).prop_map(|gap_us| Input::Tick { gap_us }),
+        1 => Just(Input::Tick { gap_us: 0 }),
+        25 => robot,
+        12 => (est_age, deformation(), spread).prop_map(|(age_us, value, spread)| Input::Estimate { age_us, value, spread }),
+        3 => operator().prop_map(Input::Operator),
+    ]
+}
+
+/// Valid parameters with arbitrary limits, gains, filters, watchdogs and offsets.
+fn params() -> impl Strategy<Value = Params> {
+    let limits = (
+        0.02..1.0f64,
+        proptest::array::uniform3(0.02..1.0f64),
+        0.05..2.0f64,
+        proptest::array::uniform3(0.05..2.0f64),
+        0.05..5.0f64,
+        0.1..10.0f64,
+    );
+    let filter = prop_oneof![Just(FilterKind::None), Just(FilterKind::FirstOrder), Just(FilterKind::Butterworth2)];
+    let watchdog = (20_000..400_000u64, 0..1_000_000u64, 10_000..200_000u64);
+    let offset = (proptest::array::uniform3(-0.2..0.2f64), proptest::array::uniform3(-3.2..3.2f64));
+    (
+        limits,
+        filter,
+        0.5..30.0f64,
+        watchdog,
+        any::<bool>(),
+        offset,
+        0.0..5.0f64,
+        0.0..0.05f64,
+    )
+        .prop_map(|(l, kind, cutoff_hz, (hold, extra, robot), compensate, (t, rv), gain, band)| {
+            let mut p = Params::default();
+            (p.limits.linear_speed, p.limits.linear_speed_per_axis, p.limits.angular_speed) = (l.0, l.1, l.2);
+            (
+                p.limits.angular_speed_per_axis,
+                p.limits.linear_acceleration,
+                p.limits.angular_acceleration,
+            ) = (l.3, l.4, l.5);
+            p.filter.kind = kind;
+            p.filter.cutoff_hz = cutoff_hz;
+            p.watchdog.hold_after_us = Duration::from_micros(hold);
+            p.watchdog.fault_after_us = Duration::from_micros(hold + extra);
+            p.watchdog.robot_state_timeout_us = Duration::from_micros(robot);
+            p.latency_compensation = compensate;
+            p.flange_to_r = PoseVec {
+                translation: t,
+                rotation_vector: rv,
+            };
+            p.gains = PerAxis::split(gain, gain);
+            p.dead_band = PerAxis::split(band, band * 2.0);
+            p.validate().unwrap();
+            p
+        })
+}
+
+fn scenario() -> impl Strategy<Value = (Params, Vec<Input>)> {
+    (params(), proptest::collection::vec(input(), 1..800))
+}
+
+/// What one run did, to show the properties were not checked vacuously.
+#[derive(Default, Debug)]
+struct Coverage {
+    ticks: usize,
+    moving_ticks: usize,
+    speed_limited: usize,
+    accel_limited: usize,
+    faults: usize,
+    immediate_stops: usize,
+    /// Ticks decelerating because the estimates went stale.
+    stale_stops: usize,
+}
+
+fn offset(now: Instant, age_us: i64) -> Instant {
+    Instant::from_micros((now.micros as i64 - age_us).max(0) as u64)
+}
+
+fn norm(v: &[f64; 3]) -> f64 {
+    (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
+}
+
+/// Drives a controller through the inputs, checking every property on every tick. Returns the
+/// outputs and events (for the determinism test) and what was exercised.
+fn check(p: &Params, inputs: &[Input]) -> Result<(Vec<TickOutput>, Vec<Event>, Coverage), TestCaseError> {
+    const TOL: f64 = 1e-9;
+    let l = p.limits;
+    let stop_s = l.stop_time_s();
+    let mut c = Controller::new(*p).unwrap();
+    let mut now = Instant::from_secs(100);
+    let mut prev_tick: Option<Instant> = None;
+    let mut prev_cmd = Twist::ZERO;
+    // The newest capture instant of any estimate handed in with a stamp not in the future:
+    // no estimate the controller could consider fresh is newer.
+    let mut newest_capture: Option<Instant> = None;
+    // Flags of the newest robot state the controller can have taken (same ordering rule).
+    let mut robot: Option<(Instant, bool)> = None;
+    // The tick before the current run of Disabled/Fault ticks.
+    let mut inactive_from: Option<Instant> = None;
+    let (mut outs, mut events, mut cov) = (Vec::new(), Vec::new(), Coverage::default());
+
+    for input in inputs {
+        match input {
+            Input::Tick { gap_us } => now = Instant::from_micros(now.micros + gap_us),
+            Input::Estimate { age_us, value, spread } => {
+                let captured = offset(now, *age_us);
+                if captured <= now {
+                    newest_capture = newest_capture.max(Some(captured));
+                }
+                c.handle_estimate(
+                    now,
+                    Estimate {
+                        captured,
+                        value: Deformation::from_array(*value),
+                        spread: PerAxis::from_array(*spread),
+                    },
+                );
+                continue;
+            }
+            Input::Robot {
+                age_us,
+                pose,
+                running,
+                protective_stop,
+                emergency_stop,
+            } => {
+                let measured = offset(now, *age_us);
+                if measured <= now && robot.is_none_or(|(t, _)| measured > t) {
+                    robot = Some((measured, *emergency_stop || *protective_stop || !*running));
+                }
+                let flange = PoseVec {
+                    translation: [pose[0], pose[1], pose[2]],
+                    rotation_vector: [pose[3], pose[4], pose[5]],
+                };
+                let s = RobotState {
+                    measured,
+                    flange,
+                    running: *running,
+                    protective_stop: *protective_stop,
+                    emergency_stop: *emergency_stop,
+                };
+                c.handle_robot_state(now, s);
+                continue;
+            }
+            Input::Operator(op) => {
+                c.handle_operator(now, *op);
+                continue;
+            }
+        }
+
+        let out = c.handle_tick(now);
+        while let Some(e) = c.poll_event() {
+            if matches!(e, Event::FaultLatched { .. }) {
+                cov.faults += 1;
+            }
+            events.push(e);
+        }
+        let cmd = out.command;
+        let dt = prev_tick.map_or(0.0, |t| now.saturating_duration_since(t).as_secs_f64());
+        cov.ticks += 1;
+
+        // 1. Finite.
+        prop_assert!(cmd.is_finite(), "non-finite command {cmd:?}");
+        // 2. Speed limits, per axis and as norms.
+        prop_assert!(
+            norm(&cmd.linear) <= l.linear_speed * (1.0 + TOL),
+            "linear speed {} > {}",
+            norm(&cmd.linear),
+            l.linear_speed
+        );
+        prop_assert!(
+            norm(&cmd.angular) <= l.angular_speed * (1.0 + TOL),
+            "angular speed {} > {}",
+            norm(&cmd.angular),
+            l.angular_speed
+        );
+        for i in 0..3 {
+            prop_assert!(
+                cmd.linear[i].abs() <= l.linear_speed_per_axis[i] * (1.0 + TOL),
+                "v[{i}] = {}",
+                cmd.linear[i]
+            );
+            prop_assert!(
+                cmd.angular[i].abs() <= l.angular_speed_per_axis[i] * (1.0 + TOL),
+                "w[{i}] = {}",
+                cmd.angular[i]
+            );
+        }
+        // 3. Acceleration limits on every change, stops included, unless the robot has
+        //    already stopped by itself; then the command is zero at once.
+        let halted = robot.is_some_and(|(_, h)| h);
+        if halted {
+            prop_assert!(cmd.is_zero(), "robot reports a stop but the command is {cmd:?}");
+            cov.immediate_stops += usize::from(!prev_cmd.is_zero());
+        } else {
+            let dl = norm(&core::array::from_fn(|i| cmd.linear[i] - prev_cmd.linear[i]));
+            let da = norm(&core::array::from_fn(|i| cmd.angular[i] - prev_cmd.angular[i]));
+            prop_assert!(
+                dl <= l.linear_acceleration * dt * (1.0 + TOL) + 1e-15,
+                "linear change {dl} in {dt} s"
+            );
+            prop_assert!(
+                da <= l.angular_acceleration * dt * (1.0 + TOL) + 1e-15,
+                "angular change {da} in {dt} s"
+            );
+        }
+        // 4. Disabled and Fault: the command only shrinks, and is exactly zero once a full stop
+        //    time has passed since the tick before they began (plus one tick).
+        if matches!(out.mode, Mode::Disabled | Mode::Fault) {
+            let from = *inactive_from.get_or_insert(prev_tick.unwrap_or(now));
+            prop_assert!(
+                norm(&cmd.linear) <= norm(&prev_cmd.linear) * (1.0 + TOL),
+                "speed grew in {:?}",
+                out.mode
+            );
+            prop_assert!(
+                norm(&cmd.angular) <= norm(&prev_cmd.angular) * (1.0 + TOL),
+                "angular speed grew in {:?}",
+                out.mode
+            );
+            if now.saturating_duration_since(from).as_secs_f64() >= stop_s + MAX_TICK_GAP_US as f64 * 1e-6 {
+                prop_assert!(
+                    cmd.is_zero(),
+                    "{:?} for {:?} but still commanding {cmd:?}",
+                    out.mode,
+                    now.saturating_duration_since(from)
+                );
+            }
+        } else {
+            inactive_from = None;
+        }
+        // 5. At rest within hold_after + stop time (+ one tick) of the last fresh estimate.
+        let deadline = match newest_capture {
+            None => Some(0.0),
+            Some(t) => {
+                let since = now.saturating_duration_since(t).as_secs_f64();
+                let limit = p.watchdog.hold_after_us.as_secs_f64() + stop_s + MAX_TICK_GAP_US as f64 * 1e-6;
+                (since > limit).then_some(since)
+            }
+        };
+        if deadline.is_some() {
+            prop_assert!(
+                cmd.is_zero(),
+                "no fresh estimate for {deadline:?} s but commanding {cmd:?} ({:?})",
+                out.status
+            );
+        }
+        let stale = matches!(
+            out.status,
+            StatusCode::Holding(HoldReason::StaleEstimate) | StatusCode::Fault(FaultCause::EstimateTimeout)
+        );
+        cov.stale_stops += usize::from(stale && !prev_cmd.is_zero());
+        if out.mode == Mode::Following {
+            prop_assert!(matches!(out.status.code(), 0..=3), "status {:?} in Following", out.status);
+        }
+
+        cov.moving_ticks += usize::from(!cmd.is_zero());
+        cov.speed_limited += usize::from(out.limits.speed);
+        cov.accel_limited += usize::from(out.limits.acceleration);
+        prev_cmd = cmd;
+        prev_tick = Some(now);
+        outs.push(out);
+    }
+    Ok((outs, events, cov))
+}
+
+/// A well-behaved cell that follows a person far from the reference (so the robot moves at its
+/// limits), until the estimates stop at a random instant; then only robot states and ticks,
+/// for longer than the bound.
+fn moving_then_silent() -> impl Strategy<Value = (Params, Vec<Input>)> {
+    let direction = proptest::array::uniform5(-1.0..1.0f64);
+    let gaps = proptest::collection::vec((2_000..=MAX_TICK_GAP_US, 0..150_000i64), 64);
+    (params(), direction, 20..400usize, gaps).prop_map(|(mut p, dir, follow_ticks, gaps)| {
+        // Well past any dead band, inside the envelope: the robot moves as fast as allowed.
+        let dir = dir.map(|d| d.signum() * (0.6 + 0.4 * d.abs()));
+        let value = [0.1 * dir[0], 0.6 + 0.1 * dir[1], 0.1 * dir[2], 0.3 * dir[3], 0.3 * dir[4]];
+        p.max_spread = PerAxis::split(1.0, 1.0);
+        // A healthy cell: robot states and estimates arrive well within their watchdogs.
+        let w = &mut p.watchdog;
+        w.robot_state_timeout_us.micros = w.robot_state_timeout_us.micros.max(2 * MAX_TICK_GAP_US);
+        w.hold_after_us.micros = w.hold_after_us.micros.max(3 * MAX_TICK_GAP_US);
+        w.fault_after_us.micros = w.fault_after_us.micros.max(w.hold_after_us.micros);
+        let max_age = (w.hold_after_us.micros - 2 * MAX_TICK_GAP_US) as i64;
+        let silent_us = w.hold_after_us.micros + (p.limits.stop_time_s() * 1e6) as u64 + 3 * MAX_TICK_GAP_US;
+
+        let robot = Input::Robot {
+            age_us: 0,
+            pose: [0.4, 0.0, 0.5, 3.1, 0.0, 0.0],
+            running: true,
+            protective_stop: false,
+            emergency_stop: false,
+        };
+        let mut v = vec![robot.clone(), Input::Operator(Operator::Enable)];
+        let mut silent_for = 0;
+        for (i, &(gap_us, est_age)) in gaps.iter().cycle().enumerate() {
+            v.push(Input::Tick { gap_us });
+            v.push(robot.clone());
+            if i < follow_ticks {
+                v.push(Input::Estimate {
+                    age_us: est_age % max_age,
+                    value,
+                    spread: [0.0; 5],
+                });
+            } else if silent_for > silent_us {
+                break;
+            } else {
+                silent_for += gap_us;
+            }
+        }
+        (p, v)
+    })
+}
+
+proptest! {
+    #![proptest_config(Config {
+        cases: 768,
+        failure_persistence: Some(Box::new(FileFailurePersistence::Direct("tests/properties.proptest-regressions"))),
+        ..Config::default()
+    })]
+
+    #[test]
+    fn a_silent_camera_brings_the_robot_to_rest_in_bounded_time((p, inputs) in moving_then_silent()) {
+        let (outs, events, cov) = check(&p, &inputs)?;
+        // The scenario is not vacuous: the robot did move, and was stopped by the watchdog.
+        prop_assert!(cov.moving_ticks > 0 && cov.stale_stops > 0, "{cov:?} {:?}", &events[..events.len().min(6)]);
+        prop_assert!(outs.last().unwrap().command.is_zero());
+    }
+
+    #[test]
+    fn every_tick_is_safe((p, inputs) in scenario()) {
+        check(&p, &inputs)?;
+    }
+
+    #[test]
+    fn same_inputs_give_bit_identical_outputs((p, inputs) in scenario()) {
+        let (a, ea, _) = check(&p, &inputs)?;
+        let (b, eb, _) = check(&p, &inputs)?;
+        prop_assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(&b) {
+            let bits = |t: &TickOutput| t.command.to_array().map(f64::to_bits);
+            prop_assert_eq!(bits(x), bits(y));
+            prop_assert_eq!((x.mode, x.status, x.limits, x.estimate_age), (y.mode, y.status, y.limits, y.estimate_age));
+            let dbits = |t: &TickOutput| t.deformation.map(|d| d.to_array().map(f64::to_bits));
+            prop_assert_eq!(dbits(x), dbits(y));
+        }
+        prop_assert_eq!(format!("{ea:?}"), format!("{eb:?}"));
+    }
+}
+
+/// The generated scenarios really exercise what the properties are about: motion, both
+/// limits, faults, immediate stops and stops after the estimates end.
+#[test]
+fn the_generator_exercises_the_interesting_cases() {
+    let mut runner = TestRunner::new_with_rng(
+        Config::default(),
+        TestRng::deterministic_rng(proptest::test_runner::RngAlgorithm::ChaCha),
+    );
+    let strategy = scenario();
+    let mut total = Coverage::default();
+    for _ in 0..300 {
+        let (p, inputs) = strategy.new_tree(&mut runner).unwrap().current();
+        let (_, _, c) = check(&p, &inputs).unwrap();
+        total.ticks += c.ticks;
+        total.moving_ticks += c.moving_ticks;
+        total.speed_limited += c.speed_limited;
+        total.accel_limited += c.accel_limited;
+        total.faults += c.faults;
+        total.immediate_stops += c.immediate_stops;
+        total.stale_stops += c.stale_stops;
+    }
+    eprintln!("{total:?}");
+    assert!(total.moving_ticks * 20 > total.ticks, "too few moving ticks: {total:?}");
+    assert!(total.speed_limited > 100 && total.accel_limited > 100, "{total:?}");
+    assert!(
+        total.faults > 100 && total.immediate_stops > 5 && total.stale_stops > 5,
+        "{total:?}"
+    );
+}
