@@ -358,7 +358,8 @@ fn a_pure_rotation_error_turns_the_robot_about_r_without_moving_r() {
         ..Params::default()
     };
     let mut cell = Cell::new(p);
-    cell.value = Deformation::new(0.0, 0.6, 0.0, 0.0, 0.1);
+    // About R's y, which is perpendicular to the lever arm (R lies along the flange's z).
+    cell.value = Deformation::new(0.0, 0.6, 0.0, 0.1, 0.0);
     cell.op(Operator::Enable);
     let out = cell.ticks(3);
     let tw = out.command;
@@ -370,10 +371,11 @@ fn a_pure_rotation_error_turns_the_robot_about_r_without_moving_r() {
     // Velocity of R's origin = flange velocity + ω × lever.
     let v_r = Vector3::from(tw.linear) + w.cross(&lever);
     assert!(v_r.norm() < 1e-12, "R's origin moves at {v_r:?}");
-    let r_z = (flange.rotation * f2r.rotation) * Vector3::z();
+    assert!(w.cross(&lever).norm() > 1e-3, "the test needs a lever arm");
+    let r_y = (flange.rotation * f2r.rotation) * Vector3::y();
     assert!(
-        (w.normalize().dot(&r_z) - 1.0).abs() < 1e-12,
-        "turns about {w:?}, not R's +z {r_z:?}"
+        (w.normalize().dot(&r_y) - 1.0).abs() < 1e-12,
+        "turns about {w:?}, not R's +y {r_y:?}"
     );
 }
 
