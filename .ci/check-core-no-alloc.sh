@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# The control core must not be able to allocate. Checked three ways, all from the build graph:
+#  1. core/src/lib.rs is #![no_std] and no file of the core names `extern crate alloc` or
+#     `extern crate std`, so the compiler refuses Box, Vec, String and friends in the core;
+#  2. none of the core's (non-proc-macro) dependencies is built with a `std` or `alloc` feature
+#     when the core is built on its own (`cargo build -p plyfollow-core`);
+#  3. the feature check itself still detects a dependency with `std` (so it cannot pass vacuously).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+fail() { echo "check-core-no-alloc: $*" >&2; exit 1; }
+
+grep -q '^#!\[no_std\]' core/src/lib.rs || fail "core/src/lib.rs is not #![no_std]"
+if grep -rnE 'extern crate (alloc|std)' core/src; then
+    fail "the core must not link alloc or std"
+fi
+
+features() {
+    cargo tree -p plyfollow-core -e normal,features,no-proc-macro --prefix none "$@"
+}
+if features | grep -E 'feature "(std|alloc)"'; then
+    fail "a dependency of plyfollow-core is built with std or alloc (above)"
+fi
+features --features nalgebra/std | grep -qE 'feature "std"' || fail "the feature check no longer detects std"
+
+echo "check-core-no-alloc: plyfollow-core is no_std, links no alloc, and its dependencies are built without std/alloc"
