@@ -12,13 +12,30 @@ const PERIOD: Duration = Duration::from_micros(8_000);
 fn robot(measured: Instant, k: u64) -> RobotState {
     // A moving, tilted flange so every transform does real work.
     let s = k as f64 * 1e-4;
-    let flange = PoseVec { translation: [0.4 + s, -0.1, 0.5], rotation_vector: [3.0, 0.2 + s, 0.1] };
-    RobotState { measured, flange, running: true, protective_stop: false, emergency_stop: false }
+    let flange = PoseVec {
+        translation: [0.4 + s, -0.1, 0.5],
+        rotation_vector: [3.0, 0.2 + s, 0.1],
+    };
+    RobotState {
+        measured,
+        flange,
+        running: true,
+        protective_stop: false,
+        emergency_stop: false,
+    }
 }
 
 fn estimate(captured: Instant, far: bool) -> Estimate {
-    let value = if far { Deformation::new(0.08, 0.70, -0.05, 0.2, -0.15) } else { Deformation::new(0.0, 0.6, 0.0, 0.0, 0.0) };
-    Estimate { captured, value, spread: PerAxis::split(0.005, 0.01) }
+    let value = if far {
+        Deformation::new(0.08, 0.70, -0.05, 0.2, -0.15)
+    } else {
+        Deformation::new(0.0, 0.6, 0.0, 0.0, 0.0)
+    };
+    Estimate {
+        captured,
+        value,
+        spread: PerAxis::split(0.005, 0.01),
+    }
 }
 
 fn params() -> Params {
@@ -29,7 +46,10 @@ fn params() -> Params {
     // Tight limits so that both bind on the measured tick (the cost does not depend on values).
     p.limits.linear_speed = 0.03;
     p.limits.linear_acceleration = 0.05;
-    p.flange_to_r = PoseVec { translation: [0.0, 0.02, 0.12], rotation_vector: [std::f64::consts::PI, 0.0, 0.0] };
+    p.flange_to_r = PoseVec {
+        translation: [0.0, 0.02, 0.12],
+        rotation_vector: [std::f64::consts::PI, 0.0, 0.0],
+    };
     p
 }
 
@@ -58,7 +78,11 @@ fn warmed_up() -> (Controller, Instant) {
 fn bench(c: &mut Criterion) {
     let (ctl, now) = warmed_up();
     c.bench_function("handle_tick (butterworth, compensation, speed+accel limits)", |b| {
-        b.iter_batched_ref(|| ctl.clone(), |ctl| black_box(ctl.handle_tick(black_box(now))), BatchSize::SmallInput)
+        b.iter_batched_ref(
+            || ctl.clone(),
+            |ctl| black_box(ctl.handle_tick(black_box(now))),
+            BatchSize::SmallInput,
+        )
     });
 
     let (mut ctl, mut now) = warmed_up();

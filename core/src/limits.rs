@@ -117,7 +117,10 @@ mod tests {
 
     #[test]
     fn per_axis_limit_binds() {
-        let l = LimitParams { linear_speed_per_axis: [0.25, 0.25, 0.05], ..LimitParams::default() };
+        let l = LimitParams {
+            linear_speed_per_axis: [0.25, 0.25, 0.05],
+            ..LimitParams::default()
+        };
         let (out, _) = limit_speed(
             &Twist {
                 linear: [0.0, 0.1, 0.1],
