@@ -421,3 +421,29 @@ fn parameters_load_from_partial_toml_and_reject_unknown_keys() {
     let text = toml::to_string(&Params::default()).unwrap();
     assert_eq!(toml::from_str::<Params>(&text).unwrap(), Params::default());
 }
+
+#[test]
+fn status_codes_are_unique() {
+    use plyfollow_core::StatusCode as S;
+    let mut all = vec![S::Following, S::DeadBand, S::SpeedLimited, S::AccelerationLimited, S::Disabled];
+    all.extend([HoldReason::NoEstimate, HoldReason::StaleEstimate].map(S::Holding));
+    all.extend(Axis::ALL.map(|a| S::Holding(HoldReason::LowConfidence(a))));
+    let faults = [
+        FaultCause::EmergencyStop,
+        FaultCause::ProtectiveStop,
+        FaultCause::RobotNotRunning,
+        FaultCause::RobotStateInvalid,
+        FaultCause::RobotStateTimeout,
+        FaultCause::EstimateNonFinite,
+        FaultCause::EstimateTimeout,
+        FaultCause::OperatorStop,
+        FaultCause::NonFiniteCommand,
+    ];
+    all.extend(faults.map(S::Fault));
+    all.extend(Axis::ALL.map(|a| S::Fault(FaultCause::EstimateOutsideEnvelope(a))));
+    let mut codes: Vec<u16> = all.iter().map(|s| s.code()).collect();
+    codes.sort_unstable();
+    codes.dedup();
+    assert_eq!(codes.len(), all.len());
+    assert_eq!(S::Fault(FaultCause::EstimateOutsideEnvelope(Axis::Rz)).code(), 114);
+}
