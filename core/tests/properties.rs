@@ -38,6 +38,8 @@ enum Input {
         emergency_stop: bool,
     },
     Operator(Operator),
+    /// The previous estimate and robot state handed in again, stamps and all.
+    Duplicate,
 }
 
 fn special() -> impl Strategy<Value = f64> {
@@ -109,6 +111,7 @@ fn input() -> impl Strategy<Value = Input> {
         25 => robot,
         12 => (est_age, deformation(), spread).prop_map(|(age_us, value, spread)| Input::Estimate { age_us, value, spread }),
         3 => operator().prop_map(Input::Operator),
+        2 => Just(Input::Duplicate),
     ]
 }
 
@@ -185,6 +188,23 @@ fn norm(v: &[f64; 3]) -> f64 {
     (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
 }
 
+/// Hands an estimate in, keeping the newest capture instant the controller could call fresh.
+fn feed_estimate(c: &mut Controller, newest_capture: &mut Option<Instant>, now: Instant, e: Estimate) {
+    if e.captured <= now {
+        *newest_capture = (*newest_capture).max(Some(e.captured));
+    }
+    c.handle_estimate(now, e);
+}
+
+/// Hands a robot state in, keeping (by the same ordering rule as the controller) whether the
+/// newest state it can have taken says the robot has stopped itself.
+fn feed_robot(c: &mut Controller, robot: &mut Option<(Instant, bool)>, now: Instant, s: RobotState) {
+    if s.measured <= now && robot.is_none_or(|(t, _)| s.measured > t) {
+        *robot = Some((s.measured, s.emergency_stop || s.protective_stop || !s.running));
+    }
+    c.handle_robot_state(now, s);
+}
+
 /// Drives a controller through the inputs, checking every property on every tick. Returns the
 /// outputs and events (for the determinism test) and what was exercised.
 fn check(p: &Params, inputs: &[Input]) -> Result<(Vec<TickOutput>, Vec<Event>, Coverage), TestCaseError> {
@@ -203,23 +223,19 @@ fn check(p: &Params, inputs: &[Input]) -> Result<(Vec<TickOutput>, Vec<Event>, C
     // The tick before the current run of Disabled/Fault ticks.
     let mut inactive_from: Option<Instant> = None;
     let (mut outs, mut events, mut cov) = (Vec::new(), Vec::new(), Coverage::default());
+    let (mut last_estimate, mut last_robot): (Option<Estimate>, Option<RobotState>) = (None, None);
 
     for input in inputs {
         match input {
             Input::Tick { gap_us } => now = Instant::from_micros(now.micros + gap_us),
             Input::Estimate { age_us, value, spread } => {
-                let captured = offset(now, *age_us);
-                if captured <= now {
-                    newest_capture = newest_capture.max(Some(captured));
-                }
-                c.handle_estimate(
-                    now,
-                    Estimate {
-                        captured,
-                        value: Deformation::from_array(*value),
-                        spread: PerAxis::from_array(*spread),
-                    },
-                );
+                let e = Estimate {
+                    captured: offset(now, *age_us),
+                    value: Deformation::from_array(*value),
+                    spread: PerAxis::from_array(*spread),
+                };
+                last_estimate = Some(e);
+                feed_estimate(&mut c, &mut newest_capture, now, e);
                 continue;
             }
             Input::Robot {
@@ -229,22 +245,29 @@ fn check(p: &Params, inputs: &[Input]) -> Result<(Vec<TickOutput>, Vec<Event>, C
                 protective_stop,
                 emergency_stop,
             } => {
-                let measured = offset(now, *age_us);
-                if measured <= now && robot.is_none_or(|(t, _)| measured > t) {
-                    robot = Some((measured, *emergency_stop || *protective_stop || !*running));
-                }
-                let flange = PoseVec {
-                    translation: [pose[0], pose[1], pose[2]],
-                    rotation_vector: [pose[3], pose[4], pose[5]],
-                };
                 let s = RobotState {
-                    measured,
-                    flange,
+                    measured: offset(now, *age_us),
+                    flange: PoseVec {
+                        translation: [pose[0], pose[1], pose[2]],
+                        rotation_vector: [pose[3], pose[4], pose[5]],
+                    },
                     running: *running,
                     protective_stop: *protective_stop,
                     emergency_stop: *emergency_stop,
                 };
-                c.handle_robot_state(now, s);
+                last_robot = Some(s);
+                feed_robot(&mut c, &mut robot, now, s);
+                continue;
+            }
+            Input::Duplicate => {
+                // Same stamps as before: taken only if they were in the future then and are
+                // newer than anything taken since.
+                if let Some(e) = last_estimate {
+                    feed_estimate(&mut c, &mut newest_capture, now, e);
+                }
+                if let Some(r) = last_robot {
+                    feed_robot(&mut c, &mut robot, now, r);
+                }
                 continue;
             }
             Input::Operator(op) => {
