@@ -1,0 +1,615 @@
+//! Synthetic datasets: the paper's acquisition procedure (its Sec. 2.3) in simulation.
+//!
+//! The person is replaced by a fixed frame holding the ply (as in the paper's rig); the robot
+//! visits a grid of deformation states relative to it, waits for the ply to settle, and takes
+//! `shots` depth images per pose, each with its own sensor noise. Output is the dataset format of
+//! DESIGN.md §6: `dataset.toml`, `labels.csv`, `frames/<grasp>/<pose>-<shot>.png` (16-bit
+//! millimetres).
+//!
+//! Work is cut into units of `chunk_poses` consecutive poses of one grasp configuration. Each
+//! unit starts from a ply freshly settled at its first pose, so its frames do not depend on which
+//! thread ran it or in what order: the output is the same for any number of threads, and it is
+//! deterministic in the seed. A unit's frames are written to temporary names and renamed, then
+//! its labels are written to `parts/<grasp>-<unit>.csv` (also by rename); on a rerun into the same
+//! folder, units whose part exists are skipped, so an interrupted run resumes without duplicating
+//! or losing frames. When every unit is done, `labels.csv` is assembled from the parts.
+
+pub mod grid;
+
+use std::collections::BTreeMap;
+use std::fs;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use nalgebra::Isometry3;
+use plyfollow_core::Deformation;
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use crate::camera::{CameraError, DepthImage, Intrinsics, OwnedMesh, Renderer, SensorModel};
+use crate::config::{DatasetSection, Resolved};
+use crate::ply::{GraspConfig, Material, Ply, PlyConfig, PlyError};
+use crate::world::{floor_mesh, mix, scene};
+use grid::PoseGrid;
+
+/// Version of the dataset layout this code writes.
+pub const FORMAT_VERSION: u32 = 1;
+
+/// Why a dataset cannot be generated.
+#[derive(Debug, Error)]
+pub enum DatasetError {
+    /// A configuration value is out of range.
+    #[error("{key} = {value}: {problem}")]
+    Config {
+        /// The key path.
+        key: &'static str,
+        /// The value.
+        value: f64,
+        /// What is wrong.
+        problem: &'static str,
+    },
+    /// The output folder holds a dataset made with other settings.
+    #[error("{path} was generated with different settings ({key} differs): choose another --out, or delete the folder to start over")]
+    Mismatch {
+        /// The existing `dataset.toml`.
+        path: PathBuf,
+        /// The first key that differs.
+        key: String,
+    },
+    /// A file could not be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// An existing `dataset.toml` is not readable.
+    #[error("{path}: {message}")]
+    Parse {
+        /// The file.
+        path: PathBuf,
+        /// The parser's message.
+        message: String,
+    },
+    /// The ply simulation failed.
+    #[error("grasp {grasp}, pose {pose}: ply: {source}")]
+    Ply {
+        /// The grasp configuration.
+        grasp: String,
+        /// The pose id.
+        pose: usize,
+        /// Why.
+        source: PlyError,
+    },
+    /// Rendering or writing a frame failed.
+    #[error("grasp {grasp}, pose {pose}: camera: {source}")]
+    Camera {
+        /// The grasp configuration.
+        grasp: String,
+        /// The pose id.
+        pose: usize,
+        /// Why.
+        source: CameraError,
+    },
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> DatasetError + '_ {
+    move |source| DatasetError::Io {
+        path: path.to_owned(),
+        source,
+    }
+}
+
+/// Where the data came from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Source {
+    /// `simulator` or `cell`.
+    pub kind: String,
+    /// The simulator's seed.
+    pub seed: u64,
+    /// The program and version that wrote it.
+    pub generator: String,
+}
+
+/// The camera, as recorded in `dataset.toml`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraRecord {
+    /// Pinhole intrinsics of the frames.
+    pub intrinsics: Intrinsics,
+    /// The sensor model used for noise and dropouts.
+    pub sensor: SensorModel,
+    /// Camera position in the flange frame, metres.
+    pub eye: [f64; 3],
+    /// A point on the optical axis in the flange frame, metres.
+    pub target: [f64; 3],
+    /// Depth unit of the PNG values, metres (0.001: millimetres).
+    pub depth_unit_m: f64,
+}
+
+/// The poses, as recorded in `dataset.toml`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PosesRecord {
+    /// The reference deformation the grid is centred on.
+    pub rest: Deformation,
+    /// Ranges and steps.
+    pub grid: PoseGrid,
+    /// Poses in the whole grid.
+    pub grid_poses: usize,
+    /// Share of the grid visited per grasp configuration.
+    pub fraction: f64,
+    /// Poses visited per grasp configuration.
+    pub poses_per_grasp: usize,
+    /// Images per pose.
+    pub shots: u32,
+}
+
+/// How the acquisition was run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AcquisitionRecord {
+    /// Virtual move time between poses, s.
+    pub move_time_s: f64,
+    /// Longest settling per pose, s.
+    pub settle_max_s: f64,
+    /// Settling speed threshold, m/s.
+    pub settle_speed_m_s: f64,
+    /// Poses per unit of work.
+    pub chunk_poses: usize,
+    /// Whether a person's body was drawn.
+    pub body_visible: bool,
+    /// Floor height in the base frame, m.
+    pub floor_z_m: f64,
+}
+
+/// `dataset.toml`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DatasetManifest {
+    /// Layout version.
+    pub format: u32,
+    /// What this is, in words.
+    pub what: String,
+    /// Where it came from.
+    pub source: Source,
+    /// The labels file, relative to the folder.
+    pub labels: String,
+    /// The frames folder, relative to the folder.
+    pub frames: String,
+    /// The camera.
+    pub camera: CameraRecord,
+    /// The poses.
+    pub poses: PosesRecord,
+    /// The grasp configurations, in order.
+    pub grasps: Vec<GraspConfig>,
+    /// The ply's material.
+    pub material: Material,
+    /// The ply model's numerical settings.
+    pub ply_model: PlyConfig,
+    /// How it was acquired.
+    pub acquisition: AcquisitionRecord,
+}
+
+/// What a run did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Report {
+    /// Units of work in the dataset.
+    pub units: usize,
+    /// Units done by this run.
+    pub units_done: usize,
+    /// Units found done by an earlier run.
+    pub units_resumed: usize,
+    /// Frames written by this run.
+    pub frames_written: usize,
+    /// Frames in the dataset.
+    pub frames_total: usize,
+    /// Whether the dataset is complete (`labels.csv` written).
+    pub complete: bool,
+}
+
+/// Options of a run beyond the configuration.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct RunOptions {
+    /// Show a progress bar on stderr (hidden anyway when stderr is not a terminal).
+    pub progress: bool,
+    /// Stop after this many units (simulates an interruption; for tests).
+    pub max_units: Option<usize>,
+}
+
+struct Unit {
+    grasp: usize,
+    index: usize,
+    poses: Vec<usize>,
+}
+
+fn fnv(s: &str) -> u64 {
+    s.bytes()
+        .fold(0xcbf2_9ce4_8422_2325, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3))
+}
+
+/// The manifest a configuration produces.
+pub fn manifest(cfg: &Resolved) -> Result<DatasetManifest, DatasetError> {
+    let d: &DatasetSection = &cfg.config.dataset;
+    let grasps = d
+        .grasps
+        .iter()
+        .map(|g| {
+            GraspConfig::preset(g).ok_or(DatasetError::Config {
+                key: "dataset.grasps",
+                value: f64::NAN,
+                problem: "unknown grasp preset",
+            })
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let poses_per_grasp = d.grid.visit_order(d.fraction, 0).len();
+    Ok(DatasetManifest {
+        format: FORMAT_VERSION,
+        what: "synthetic depth images of a ply held by a robot and a fixed frame, labelled with the deformation state".to_owned(),
+        source: Source {
+            kind: "simulator".to_owned(),
+            seed: cfg.config.seed,
+            generator: format!("plyfollow-sim {}", env!("CARGO_PKG_VERSION")),
+        },
+        labels: "labels.csv".to_owned(),
+        frames: "frames".to_owned(),
+        camera: CameraRecord {
+            intrinsics: cfg.intrinsics,
+            sensor: cfg.config.camera.sensor,
+            eye: cfg.config.camera.eye,
+            target: cfg.config.camera.target,
+            depth_unit_m: 0.001,
+        },
+        poses: PosesRecord {
+            rest: cfg.rest,
+            grid: d.grid,
+            grid_poses: d.grid.len(),
+            fraction: d.fraction,
+            poses_per_grasp,
+            shots: d.shots,
+        },
+        grasps,
+        material: cfg.material.clone(),
+        ply_model: cfg.config.ply.model.clone(),
+        acquisition: AcquisitionRecord {
+            move_time_s: d.move_time_s,
+            settle_max_s: d.settle_max_s,
+            settle_speed_m_s: d.settle_speed_m_s,
+            chunk_poses: d.chunk_poses,
+            body_visible: d.body_visible,
+            floor_z_m: cfg.config.world.floor_z_m,
+        },
+    })
+}
+
+/// The first key path at which two TOML values differ.
+fn first_difference(a: &toml::Value, b: &toml::Value, path: &str) -> Option<String> {
+    match (a, b) {
+        (toml::Value::Table(x), toml::Value::Table(y)) => {
+            let keys: std::collections::BTreeSet<&String> = x.keys().chain(y.keys()).collect();
+            keys.into_iter().find_map(|k| {
+                let p = if path.is_empty() { k.clone() } else { format!("{path}.{k}") };
+                match (x.get(k), y.get(k)) {
+                    (Some(u), Some(v)) => first_difference(u, v, &p),
+                    _ => Some(p),
+                }
+            })
+        }
+        _ if a == b => None,
+        _ => Some(if path.is_empty() { "(root)".to_owned() } else { path.to_owned() }),
+    }
+}
+
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DatasetError> {
+    let tmp = path.with_extension("tmp");
+    fs::write(&tmp, bytes).map_err(io_err(&tmp))?;
+    fs::rename(&tmp, path).map_err(io_err(path))
+}
+
+/// Generates (or resumes) a dataset in `out`.
+pub fn generate(cfg: &Resolved, out: &Path, opts: RunOptions) -> Result<Report, DatasetError> {
+    let man = manifest(cfg)?;
+    let man_text = toml::to_string_pretty(&man).map_err(|e| DatasetError::Parse {
+        path: out.join("dataset.toml"),
+        message: e.to_string(),
+    })?;
+    fs::create_dir_all(out.join("parts")).map_err(io_err(out))?;
+    let man_path = out.join("dataset.toml");
+    if man_path.exists() {
+        let old = fs::read_to_string(&man_path).map_err(io_err(&man_path))?;
+        let old: toml::Value = toml::from_str(&old).map_err(|e| DatasetError::Parse {
+            path: man_path.clone(),
+            message: e.to_string(),
+        })?;
+        let new: toml::Value = toml::from_str(&man_text).map_err(|e| DatasetError::Parse {
+            path: man_path.clone(),
+            message: e.to_string(),
+        })?;
+        if let Some(key) = first_difference(&old, &new, "") {
+            return Err(DatasetError::Mismatch { path: man_path, key });
+        }
+    } else {
+        write_atomic(&man_path, man_text.as_bytes())?;
+    }
+    let d = &cfg.config.dataset;
+    let mut units = Vec::new();
+    for (gi, g) in man.grasps.iter().enumerate() {
+        fs::create_dir_all(out.join("frames").join(&g.name)).map_err(io_err(out))?;
+        let order = d.grid.visit_order(d.fraction, mix(cfg.config.seed, fnv(&g.name)));
+        for (index, chunk) in order.chunks(d.chunk_poses).enumerate() {
+            units.push(Unit {
+                grasp: gi,
+                index,
+                poses: chunk.to_vec(),
+            });
+        }
+    }
+    let part_path = |u: &Unit| out.join("parts").join(format!("{}-{:05}.csv", man.grasps[u.grasp].name, u.index));
+    let shots = d.shots as usize;
+    let frames_total: usize = units.iter().map(|u| u.poses.len() * shots).sum();
+    let todo: Vec<&Unit> = units.iter().filter(|u| !part_path(u).exists()).collect();
+    let resumed = units.len() - todo.len();
+    let frames_resumed = frames_total - todo.iter().map(|u| u.poses.len() * shots).sum::<usize>();
+    let todo: Vec<&Unit> = match opts.max_units {
+        Some(n) => todo.into_iter().take(n).collect(),
+        None => todo,
+    };
+    let bar = if opts.progress {
+        ProgressBar::with_draw_target(Some(frames_total as u64), ProgressDrawTarget::stderr())
+    } else {
+        ProgressBar::hidden()
+    };
+    bar.set_style(
+        ProgressStyle::with_template("{spinner} {msg} [{bar:40}] {pos}/{len} frames, {per_sec}, ETA {eta}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    bar.set_message(format!("{} → {}", man.material.name, out.display()));
+    bar.set_position(frames_resumed as u64);
+    let threads = if d.threads == 0 {
+        std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+    } else {
+        d.threads
+    }
+    .min(todo.len().max(1));
+    let next = AtomicUsize::new(0);
+    let abort = AtomicBool::new(false);
+    let first_error: Mutex<Option<DatasetError>> = Mutex::new(None);
+    let written = AtomicUsize::new(0);
+    let done_units = AtomicUsize::new(0);
+    std::thread::scope(|s| {
+        for _ in 0..threads {
+            s.spawn(|| {
+                let mut worker = match Worker::new(cfg, &man) {
+                    Ok(w) => w,
+                    Err(e) => {
+                        abort.store(true, Ordering::SeqCst);
+                        if let Ok(mut g) = first_error.lock() {
+                            g.get_or_insert(e);
+                        }
+                        return;
+                    }
+                };
+                while !abort.load(Ordering::SeqCst) {
+                    let i = next.fetch_add(1, Ordering::SeqCst);
+                    let Some(unit) = todo.get(i) else { break };
+                    let res = worker.run(unit, out, &part_path(unit), &|| {
+                        bar.inc(1);
+                        written.fetch_add(1, Ordering::Relaxed);
+                    });
+                    match res {
+                        Ok(()) => {
+                            done_units.fetch_add(1, Ordering::SeqCst);
+                        }
+                        Err(e) => {
+                            abort.store(true, Ordering::SeqCst);
+                            if let Ok(mut g) = first_error.lock() {
+                                g.get_or_insert(e);
+                            }
+                        }
+                    }
+                }
+            });
+        }
+    });
+    if let Some(e) = first_error.into_inner().ok().flatten() {
+        bar.abandon_with_message("failed");
+        return Err(e);
+    }
+    let units_done = done_units.load(Ordering::SeqCst);
+    let complete = resumed + units_done == units.len();
+    if complete {
+        let mut labels = String::from("frame,grasp,pose,shot,x,y,z,ry,rz\n");
+        for u in &units {
+            let p = part_path(u);
+            labels.push_str(&fs::read_to_string(&p).map_err(io_err(&p))?);
+        }
+        write_atomic(&out.join("labels.csv"), labels.as_bytes())?;
+        bar.finish_with_message("done");
+    } else {
+        bar.abandon_with_message("interrupted: run again to resume");
+    }
+    Ok(Report {
+        units: units.len(),
+        units_done,
+        units_resumed: resumed,
+        frames_written: written.load(Ordering::SeqCst),
+        frames_total,
+        complete,
+    })
+}
+
+struct Worker<'a> {
+    cfg: &'a Resolved,
+    man: &'a DatasetManifest,
+    renderer: Renderer,
+    image: DepthImage,
+    floor: OwnedMesh,
+    h_w: Isometry3<f64>,
+    flange_to_r_inv: Isometry3<f64>,
+}
+
+impl<'a> Worker<'a> {
+    fn new(cfg: &'a Resolved, man: &'a DatasetManifest) -> Result<Worker<'a>, DatasetError> {
+        let renderer = Renderer::new(cfg.intrinsics).map_err(|source| DatasetError::Camera {
+            grasp: String::new(),
+            pose: 0,
+            source,
+        })?;
+        let image = renderer.new_image();
+        let r = &cfg.config.robot;
+        let tcp0 = plyfollow_core::PoseVec {
+            translation: r.initial_position_m,
+            rotation_vector: r.initial_rotation_vector_rad,
+        }
+        .to_isometry();
+        Ok(Worker {
+            cfg,
+            man,
+            renderer,
+            image,
+            floor: floor_mesh(cfg.config.world.floor_z_m, cfg.config.world.floor_reflectivity),
+            h_w: tcp0 * cfg.flange_to_r * cfg.rest.to_pose(),
+            flange_to_r_inv: cfg.flange_to_r.inverse(),
+        })
+    }
+
+    /// R in W for deformation `d` with H fixed.
+    fn robot_grasp(&self, d: &Deformation) -> Isometry3<f64> {
+        self.h_w * d.to_pose().inverse()
+    }
+
+    fn run(&mut self, unit: &Unit, out: &Path, part: &Path, tick: &dyn Fn()) -> Result<(), DatasetError> {
+        let d = &self.cfg.config.dataset;
+        let grasp = &self.man.grasps[unit.grasp];
+        let gname = grasp.name.clone();
+        let ply_err = |pose: usize| {
+            let g = gname.clone();
+            move |source| DatasetError::Ply { grasp: g, pose, source }
+        };
+        let grid = &d.grid;
+        let rest = self.cfg.rest;
+        let first = unit.poses[0];
+        let mut r_prev = self.robot_grasp(&grid.deformation(first, &rest));
+        let mut ply = Ply::new(&self.cfg.material, grasp, &self.cfg.config.ply.model, &r_prev, &self.h_w).map_err(ply_err(first))?;
+        ply.settle(&r_prev, &self.h_w, d.settle_max_s.max(3.0), d.settle_speed_m_s)
+            .map_err(ply_err(first))?;
+        let gseed = mix(self.cfg.config.seed, fnv(&grasp.name));
+        let body_cfg = crate::person::Body {
+            visible: d.body_visible,
+            ..self.cfg.config.world.body
+        };
+        let (hl, hr) = grasp.hands_u_m(self.cfg.material.width_m);
+        let hands = [
+            self.h_w * nalgebra::Point3::new(hl, 0.0, 0.0),
+            self.h_w * nalgebra::Point3::new(hr, 0.0, 0.0),
+        ];
+        let body = body_cfg.meshes(&self.h_w, hands, self.cfg.config.world.floor_z_m);
+        let mut lines = String::new();
+        for (k, &pose) in unit.poses.iter().enumerate() {
+            let def = grid.deformation(pose, &rest);
+            let r_w = self.robot_grasp(&def);
+            if k > 0 {
+                let steps = (d.move_time_s / 0.002).round().max(1.0) as usize;
+                for s in 1..=steps {
+                    let r_s = r_prev.lerp_slerp(&r_w, s as f64 / steps as f64);
+                    ply.step(d.move_time_s / steps as f64, &r_s, &self.h_w).map_err(ply_err(pose))?;
+                }
+                if d.settle_max_s > 0.0 {
+                    ply.settle(&r_w, &self.h_w, d.settle_max_s, d.settle_speed_m_s)
+                        .map_err(ply_err(pose))?;
+                }
+            }
+            r_prev = r_w;
+            let camera = r_w * self.flange_to_r_inv * self.cfg.flange_to_camera;
+            for shot in 0..d.shots as usize {
+                let seed = mix(gseed, (pose * d.shots as usize + shot) as u64);
+                let meshes = scene(&ply, &self.floor, &body);
+                self.renderer
+                    .render(&camera, &meshes, &self.cfg.config.camera.sensor, seed, &mut self.image)
+                    .map_err(|source| DatasetError::Camera {
+                        grasp: gname.clone(),
+                        pose,
+                        source,
+                    })?;
+                let rel = format!("frames/{}/{:06}-{}.png", grasp.name, pose, shot);
+                let path = out.join(&rel);
+                let tmp = path.with_extension("png.tmp");
+                self.image.write_png(&tmp).map_err(|source| DatasetError::Camera {
+                    grasp: gname.clone(),
+                    pose,
+                    source,
+                })?;
+                fs::rename(&tmp, &path).map_err(io_err(&path))?;
+                use std::fmt::Write as _;
+                let _ = writeln!(
+                    lines,
+                    "{rel},{},{pose},{shot},{},{},{},{},{}",
+                    grasp.name, def.x, def.y, def.z, def.ry, def.rz
+                );
+                tick();
+            }
+        }
+        let tmp = part.with_extension("tmp");
+        let mut f = fs::File::create(&tmp).map_err(io_err(&tmp))?;
+        f.write_all(lines.as_bytes()).map_err(io_err(&tmp))?;
+        f.sync_all().map_err(io_err(&tmp))?;
+        fs::rename(&tmp, part).map_err(io_err(part))?;
+        Ok(())
+    }
+}
+
+/// One row of `labels.csv`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LabelRow {
+    /// The frame's path, relative to the dataset folder.
+    pub frame: String,
+    /// The grasp configuration.
+    pub grasp: String,
+    /// The pose id in the grid.
+    pub pose: usize,
+    /// The shot of that pose.
+    pub shot: u32,
+    /// The label: the pose of H in R.
+    pub deformation: Deformation,
+}
+
+/// Reads `labels.csv` of a dataset.
+pub fn read_labels(dir: &Path) -> Result<Vec<LabelRow>, DatasetError> {
+    let path = dir.join("labels.csv");
+    let text = fs::read_to_string(&path).map_err(io_err(&path))?;
+    let mut rows = Vec::new();
+    let bad = |line: usize, what: &str| DatasetError::Parse {
+        path: path.clone(),
+        message: format!("line {line}: {what}"),
+    };
+    for (i, line) in text.lines().enumerate().skip(1) {
+        let f: Vec<&str> = line.split(',').collect();
+        if f.len() != 9 {
+            return Err(bad(i + 1, "expected 9 fields"));
+        }
+        let num = |k: usize| f[k].parse::<f64>().map_err(|_| bad(i + 1, "not a number"));
+        rows.push(LabelRow {
+            frame: f[0].to_owned(),
+            grasp: f[1].to_owned(),
+            pose: f[2].parse().map_err(|_| bad(i + 1, "pose is not an integer"))?,
+            shot: f[3].parse().map_err(|_| bad(i + 1, "shot is not an integer"))?,
+            deformation: Deformation::new(num(4)?, num(5)?, num(6)?, num(7)?, num(8)?),
+        });
+    }
+    Ok(rows)
+}
+
+/// Counts of a dataset per grasp configuration, for a summary table.
+pub fn summary(rows: &[LabelRow]) -> BTreeMap<String, usize> {
+    let mut m = BTreeMap::new();
+    for r in rows {
+        *m.entry(r.grasp.clone()).or_insert(0) += 1;
+    }
+    m
+}

@@ -1,0 +1,229 @@
+//! `plyfollow-sim`: the software-in-the-loop cell.
+//!
+//! - `serve`: the emulated UR controller on Modbus TCP, the depth camera and the truth on Zenoh,
+//!   the person playing a scenario, against the wall clock.
+//! - `dataset`: a synthetic dataset (DESIGN.md §6), resumable, on all cores.
+//! - `figure`: depth frames of the ply at rest and under each kind of deformation.
+//! - `scenarios`: the person scenarios available.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::{Context, Result, bail};
+use clap::{Parser, Subcommand};
+use plyfollow_io::ZenohArgs;
+use plyfollow_sim::config::{Resolved, SimConfig};
+use plyfollow_sim::dataset::{self, RunOptions};
+use plyfollow_sim::figure;
+use plyfollow_sim::person::Scenario;
+use plyfollow_sim::serve::{ServeOptions, serve};
+
+#[derive(Parser)]
+#[command(
+    name = "plyfollow-sim",
+    version,
+    about = "plyfollow's software-in-the-loop cell: an emulated UR controller, a ply, a depth camera and a person"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run the cell against the wall clock: Modbus TCP for the robot, Zenoh for the camera.
+    Serve {
+        /// The simulator's configuration.
+        #[arg(long, default_value = "config/sim.toml")]
+        config: PathBuf,
+        /// The person's scenario (overrides `scenario` in the file).
+        #[arg(long)]
+        scenario: Option<String>,
+        /// Modbus TCP address to listen on (overrides `robot.listen`).
+        #[arg(long)]
+        modbus: Option<String>,
+        /// Stop after this many seconds (default: until Ctrl-C).
+        #[arg(long)]
+        duration_s: Option<f64>,
+        #[command(flatten)]
+        zenoh: ZenohArgs,
+    },
+    /// Generate a synthetic dataset (resumes an interrupted one in the same folder).
+    Dataset {
+        /// The simulator's configuration (its [dataset] table).
+        #[arg(long, default_value = "config/sim.toml")]
+        config: PathBuf,
+        /// The dataset folder.
+        #[arg(long)]
+        out: PathBuf,
+        /// Share of the grid's poses per grasp (overrides dataset.fraction).
+        #[arg(long)]
+        fraction: Option<f64>,
+        /// Shots per pose (overrides dataset.shots).
+        #[arg(long)]
+        shots: Option<u32>,
+        /// Grasp configurations, comma-separated (overrides dataset.grasps).
+        #[arg(long, value_delimiter = ',')]
+        grasps: Option<Vec<String>>,
+        /// Worker threads, 0 = one per core (overrides dataset.threads).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Render the ply at rest and under each kind of deformation (false-colour PNGs).
+    Figure {
+        /// The simulator's configuration.
+        #[arg(long, default_value = "config/sim.toml")]
+        config: PathBuf,
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+        /// Colour scale: nearest depth, mm.
+        #[arg(long, default_value_t = 300)]
+        min_mm: u16,
+        /// Colour scale: farthest depth, mm.
+        #[arg(long, default_value_t = 1300)]
+        max_mm: u16,
+    },
+    /// List the scenarios.
+    Scenarios {
+        /// The simulator's configuration (for `scenarios_dir`).
+        #[arg(long, default_value = "config/sim.toml")]
+        config: PathBuf,
+    },
+}
+
+fn load(path: &std::path::Path) -> Result<Resolved> {
+    Ok(SimConfig::load(path)?)
+}
+
+fn main() {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,zenoh=warn".into()))
+        .with_writer(std::io::stderr)
+        .init();
+    if let Err(e) = run(Cli::parse()) {
+        eprintln!("plyfollow-sim: error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Serve {
+            config,
+            scenario,
+            modbus,
+            duration_s,
+            zenoh,
+        } => {
+            let mut cfg = load(&config)?;
+            if let Some(s) = scenario {
+                cfg.config.scenario = s;
+            }
+            let script = Scenario::load(&cfg.scenarios_dir, &cfg.config.scenario)?.script()?;
+            if let Some(d) = duration_s
+                && !(d.is_finite() && d > 0.0)
+            {
+                bail!("--duration-s {d}: must be a positive number of seconds");
+            }
+            let opts = ServeOptions {
+                zenoh,
+                modbus,
+                duration: duration_s.map(Duration::from_secs_f64),
+                stop: None,
+            };
+            let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+            let report = rt.block_on(serve(cfg, script, opts))?;
+            eprintln!(
+                "plyfollow-sim: {} controller cycles, {} frames published, {} dropped, {} overruns",
+                report.steps, report.frames, report.frames_dropped, report.overruns
+            );
+            Ok(())
+        }
+        Command::Dataset {
+            config,
+            out,
+            fraction,
+            shots,
+            grasps,
+            threads,
+            quiet,
+        } => {
+            let cfg = load(&config)?;
+            let mut file = cfg.config.clone();
+            if let Some(f) = fraction {
+                file.dataset.fraction = f;
+            }
+            if let Some(s) = shots {
+                file.dataset.shots = s;
+            }
+            if let Some(g) = grasps {
+                file.dataset.grasps = g;
+            }
+            if let Some(t) = threads {
+                file.dataset.threads = t;
+            }
+            let cfg = file.resolve(&config).context("with the command-line overrides")?;
+            let report = dataset::generate(
+                &cfg,
+                &out,
+                RunOptions {
+                    progress: !quiet,
+                    max_units: None,
+                },
+            )?;
+            println!(
+                "{}: {} frames ({} written now, {} of {} units resumed), {}",
+                out.display(),
+                report.frames_total,
+                report.frames_written,
+                report.units_resumed,
+                report.units,
+                if report.complete { "complete" } else { "incomplete" }
+            );
+            Ok(())
+        }
+        Command::Figure {
+            config,
+            out,
+            min_mm,
+            max_mm,
+        } => {
+            let cfg = load(&config)?;
+            std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+            let frames = figure::render_offsets(&cfg, &figure::FIGURE_OFFSETS, cfg.config.seed)?;
+            for (k, (name, d, img)) in frames.iter().enumerate() {
+                let p = out.join(format!("deformation-{k}.png"));
+                img.write_colour_png(&p, min_mm, max_mm)?;
+                println!(
+                    "{}: {name}: x {:+.3} y {:.3} z {:+.3} m, ry {:+.1}° rz {:+.1}°",
+                    p.display(),
+                    d.x,
+                    d.y,
+                    d.z,
+                    d.ry.to_degrees(),
+                    d.rz.to_degrees()
+                );
+            }
+            let imgs: Vec<_> = frames.iter().map(|f| &f.2).collect();
+            let sheet = figure::contact_sheet(&imgs, 4, 8);
+            let p = out.join("deformations.png");
+            sheet.write_colour_png(&p, min_mm, max_mm)?;
+            println!("{}: all of them, left to right, top to bottom", p.display());
+            Ok(())
+        }
+        Command::Scenarios { config } => {
+            let cfg = load(&config)?;
+            for name in Scenario::available(&cfg.scenarios_dir) {
+                match Scenario::load(&cfg.scenarios_dir, &name) {
+                    Ok(s) => println!("{name:14} {:5.1} s  {}", s.duration_s(), s.description),
+                    Err(e) => println!("{name:14} invalid: {e}"),
+                }
+            }
+            Ok(())
+        }
+    }
+}

@@ -1,0 +1,427 @@
+//! The sans-IO controller model.
+
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use serde::{Deserialize, Serialize};
+use tokio_modbus::ExceptionCode;
+
+use super::follower::{Follower, FollowerStatus};
+use super::registers::{self, addr, encode_signed};
+use super::{ROBOT_MODE_RUNNING, UrConfig, UrError, kinematics};
+
+/// Joints the initial IK solution is chosen nearest to (shoulder up, elbow up, wrist down).
+const IK_SEED: [f64; 6] = [
+    0.0,
+    -core::f64::consts::FRAC_PI_2,
+    core::f64::consts::FRAC_PI_2,
+    -core::f64::consts::FRAC_PI_2,
+    -core::f64::consts::FRAC_PI_2,
+    0.0,
+];
+
+/// Number of readable registers in 128..=275.
+const LOW_BLOCK: usize = (addr::STATE_LAST - addr::GP_FIRST + 1) as usize;
+/// Number of readable registers in 400..=405.
+const TCP_BLOCK: usize = (addr::TCP_LAST - addr::TCP_X + 1) as usize;
+
+/// UR safety mode (register 266), UR's numbering.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum SafetyMode {
+    /// 1: normal.
+    Normal,
+    /// 3: protective stop.
+    ProtectiveStop,
+    /// 7: robot emergency stop.
+    RobotEmergencyStop,
+}
+
+impl SafetyMode {
+    /// The register 266 value.
+    #[must_use]
+    pub fn code(self) -> u16 {
+        match self {
+            SafetyMode::Normal => 1,
+            SafetyMode::ProtectiveStop => 3,
+            SafetyMode::RobotEmergencyStop => 7,
+        }
+    }
+}
+
+/// Why the latest protective stop was raised.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub enum ProtectiveStopCause {
+    /// S1: the achieved TCP linear speed (m/s) exceeded the limit.
+    LinearSpeed(f64),
+    /// S1: the achieved TCP angular speed (rad/s) exceeded the limit.
+    AngularSpeed(f64),
+    /// S2: the pose the motion led to has no IK solution.
+    Unreachable,
+    /// Raised by a fault or [`UrSim::raise_protective_stop`].
+    Injected,
+}
+
+/// A snapshot of the controller's state.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct UrStatus {
+    /// Robot mode (register 258; always 7).
+    pub robot_mode: u16,
+    /// Safety mode (register 266).
+    pub safety_mode: SafetyMode,
+    /// Protective stop latched (register 261).
+    pub protective_stop: bool,
+    /// Cause of the latched protective stop.
+    pub protective_stop_cause: Option<ProtectiveStopCause>,
+    /// Emergency stop active (register 262).
+    pub emergency_stop: bool,
+    /// Whether the follower program runs.
+    pub follower_running: bool,
+    /// Whether the `StopFollower` fault is active.
+    pub follower_stopped_by_fault: bool,
+    /// Follower status (register 141).
+    pub follower: FollowerStatus,
+    /// Last sequence consumed (register 140).
+    pub last_sequence: u16,
+    /// Whether the registers are frozen (`FreezeRegisters`).
+    pub registers_frozen: bool,
+    /// Controller cycles stepped since creation.
+    pub cycle: u64,
+}
+
+/// Snapshot of every readable register.
+#[derive(Debug, Clone)]
+struct RegisterImage {
+    low: [u16; LOW_BLOCK],
+    tcp: [u16; TCP_BLOCK],
+}
+
+/// The emulated UR controller: registers, follower program, UR5 motion and safety. Sans-IO; see
+/// the module docs for the rules.
+#[derive(Debug, Clone)]
+pub struct UrSim {
+    rate_hz: f64,
+    dt: f64,
+    speed_limit: f64,
+    angular_limit: f64,
+    default_decel: f64,
+    gp: [u16; 128],
+    pose: Isometry3<f64>,
+    twist: [f64; 6],
+    joints: [f64; 6],
+    follower: Follower,
+    protective_stop: Option<ProtectiveStopCause>,
+    emergency_stop: bool,
+    follower_fault: bool,
+    frozen: Option<Box<RegisterImage>>,
+    cycle: u64,
+}
+
+fn finite(what: &'static str, v: &[f64]) -> Result<(), UrError> {
+    if v.iter().all(|x| x.is_finite()) {
+        Ok(())
+    } else {
+        Err(UrError::InvalidInput {
+            what,
+            value: format!("{v:?}"),
+            reason: "must be finite",
+        })
+    }
+}
+
+fn norm3(v: &[f64]) -> f64 {
+    (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
+}
+
+impl UrSim {
+    /// Creates the controller at the configured pose with the follower program started (F0).
+    pub fn new(config: &UrConfig) -> Result<UrSim, UrError> {
+        config.validate()?;
+        let rate_hz = config.effective_rate_hz();
+        let [x, y, z] = config.initial_position_m;
+        let [rx, ry, rz] = config.initial_rotation_vector_rad;
+        let pose = Isometry3::from_parts(
+            Translation3::new(x, y, z),
+            UnitQuaternion::from_scaled_axis(Vector3::new(rx, ry, rz)),
+        );
+        let joints = kinematics::inverse_nearest(&pose, &IK_SEED).ok_or_else(|| UrError::InvalidConfig {
+            field: "initial_position_m",
+            value: format!(
+                "{:?} with rotation vector {:?}",
+                config.initial_position_m, config.initial_rotation_vector_rad
+            ),
+            reason: "initial pose is not reachable by the UR5",
+        })?;
+        let mut sim = UrSim {
+            rate_hz,
+            dt: 1.0 / rate_hz,
+            speed_limit: config.tcp_speed_limit_m_s,
+            angular_limit: config.tcp_angular_speed_limit_rad_s,
+            default_decel: config.default_stop_deceleration_m_s2,
+            gp: [0; 128],
+            pose,
+            twist: [0.0; 6],
+            joints,
+            follower: Follower::new(config.default_stop_deceleration_m_s2),
+            protective_stop: None,
+            emergency_stop: false,
+            follower_fault: false,
+            frozen: None,
+            cycle: 0,
+        };
+        sim.update_program();
+        Ok(sim)
+    }
+
+    /// The controller period, seconds.
+    #[must_use]
+    pub fn period_s(&self) -> f64 {
+        self.dt
+    }
+
+    /// The controller rate, Hz.
+    #[must_use]
+    pub fn rate_hz(&self) -> f64 {
+        self.rate_hz
+    }
+
+    /// Controller time: cycles stepped × period, seconds.
+    #[must_use]
+    pub fn time_s(&self) -> f64 {
+        self.cycle as f64 * self.dt
+    }
+
+    /// Advances one controller cycle: the follower program (F1–F8), then motion (M1, M2) and
+    /// safety (S1, S2).
+    pub fn step(&mut self) {
+        self.cycle += 1;
+        let Some(cmd) = self.follower.cycle(&mut self.gp, self.dt, self.default_decel) else {
+            return;
+        };
+        // M1: speedl / stopl.
+        let old = self.twist;
+        let mut delta = [0.0; 6];
+        for (d, (t, u)) in delta.iter_mut().zip(cmd.target.iter().zip(old.iter())) {
+            *d = t - u;
+        }
+        let step = cmd.accel * self.dt;
+        let mut s: f64 = 1.0;
+        for n in [norm3(&delta[..3]), norm3(&delta[3..])] {
+            if n > 0.0 {
+                s = s.min(step / n);
+            }
+        }
+        let mut new = old;
+        for (u, d) in new.iter_mut().zip(delta.iter()) {
+            *u += s * d;
+        }
+        // S1: speed limits on the achieved twist.
+        let (lin, ang) = (norm3(&new[..3]), norm3(&new[3..]));
+        if lin > self.speed_limit {
+            self.raise(ProtectiveStopCause::LinearSpeed(lin));
+            return;
+        }
+        if ang > self.angular_limit {
+            self.raise(ProtectiveStopCause::AngularSpeed(ang));
+            return;
+        }
+        self.twist = new;
+        if old == [0.0; 6] && new == [0.0; 6] {
+            return;
+        }
+        // M2: integrate the mean twist; joints by IK.
+        let mut mean = [0.0; 6];
+        for (m, (a, b)) in mean.iter_mut().zip(old.iter().zip(new.iter())) {
+            *m = 0.5 * (a + b);
+        }
+        let pose = kinematics::integrate(&self.pose, &mean, self.dt);
+        match kinematics::inverse_nearest(&pose, &self.joints) {
+            Some(q) => {
+                self.pose = pose;
+                self.joints = q;
+            }
+            // S2: unreachable: stop, keep the last reachable pose and joints.
+            None => self.raise(ProtectiveStopCause::Unreachable),
+        }
+    }
+
+    /// Reads `count` registers from `first` (function codes 3 and 4).
+    pub fn read_registers(&self, first: u16, count: u16) -> Result<Vec<u16>, ExceptionCode> {
+        registers::check_read(first, count)?;
+        let live;
+        let image = match &self.frozen {
+            Some(img) => img.as_ref(),
+            None => {
+                live = self.image();
+                &live
+            }
+        };
+        Ok((first..first + count)
+            .map(|a| {
+                if a >= addr::TCP_X {
+                    image.tcp[usize::from(a - addr::TCP_X)]
+                } else {
+                    image.low[usize::from(a - addr::GP_FIRST)]
+                }
+            })
+            .collect())
+    }
+
+    /// Writes registers from `first` (function codes 6 and 16); only 128–255 are writable. While
+    /// the registers are frozen the write is acknowledged and discarded.
+    pub fn write_registers(&mut self, first: u16, values: &[u16]) -> Result<(), ExceptionCode> {
+        registers::check_write(first, values.len())?;
+        if self.frozen.is_none() {
+            let start = usize::from(first - addr::GP_FIRST);
+            self.gp[start..start + values.len()].copy_from_slice(values);
+        }
+        Ok(())
+    }
+
+    fn image(&self) -> RegisterImage {
+        let mut low = [0u16; LOW_BLOCK];
+        low[..128].copy_from_slice(&self.gp);
+        let mut put = |a: u16, v: u16| low[usize::from(a - addr::GP_FIRST)] = v;
+        put(addr::ROBOT_MODE, ROBOT_MODE_RUNNING);
+        put(addr::PROTECTIVE_STOP, u16::from(self.protective_stop.is_some()));
+        put(addr::EMERGENCY_STOP, u16::from(self.emergency_stop));
+        put(addr::SAFETY_MODE, self.safety_mode().code());
+        for (i, q) in self.joints.iter().enumerate() {
+            put(addr::JOINT_1 + i as u16, encode_signed(*q, 1e3));
+        }
+        let p = self.pose.translation.vector;
+        let r = self.pose.rotation.scaled_axis();
+        let tcp = [
+            encode_signed(p.x, 1e4),
+            encode_signed(p.y, 1e4),
+            encode_signed(p.z, 1e4),
+            encode_signed(r.x, 1e3),
+            encode_signed(r.y, 1e3),
+            encode_signed(r.z, 1e3),
+        ];
+        RegisterImage { low, tcp }
+    }
+
+    fn safety_mode(&self) -> SafetyMode {
+        if self.emergency_stop {
+            SafetyMode::RobotEmergencyStop
+        } else if self.protective_stop.is_some() {
+            SafetyMode::ProtectiveStop
+        } else {
+            SafetyMode::Normal
+        }
+    }
+
+    /// Starts (F0) or stops (F9) the program to match the stops and faults.
+    fn update_program(&mut self) {
+        let may_run = self.protective_stop.is_none() && !self.emergency_stop && !self.follower_fault;
+        if may_run && !self.follower.running() {
+            self.follower.start(&mut self.gp, self.default_decel);
+        } else if !may_run && self.follower.running() {
+            self.follower.stop(&mut self.gp);
+            self.twist = [0.0; 6];
+        }
+        if !may_run {
+            self.twist = [0.0; 6];
+        }
+    }
+
+    fn raise(&mut self, cause: ProtectiveStopCause) {
+        tracing::warn!(?cause, "ur sim: protective stop");
+        self.protective_stop = Some(cause);
+        self.update_program();
+    }
+
+    /// The TCP (flange) pose in base.
+    #[must_use]
+    pub fn tcp_pose(&self) -> Isometry3<f64> {
+        self.pose
+    }
+
+    /// The achieved TCP twist in base `[vx, vy, vz, wx, wy, wz]`, m/s and rad/s.
+    #[must_use]
+    pub fn tcp_twist(&self) -> [f64; 6] {
+        self.twist
+    }
+
+    /// Joint positions q1..q6, radians.
+    #[must_use]
+    pub fn joints(&self) -> [f64; 6] {
+        self.joints
+    }
+
+    /// A snapshot of the controller's state.
+    #[must_use]
+    pub fn status(&self) -> UrStatus {
+        UrStatus {
+            robot_mode: ROBOT_MODE_RUNNING,
+            safety_mode: self.safety_mode(),
+            protective_stop: self.protective_stop.is_some(),
+            protective_stop_cause: self.protective_stop,
+            emergency_stop: self.emergency_stop,
+            follower_running: self.follower.running(),
+            follower_stopped_by_fault: self.follower_fault,
+            follower: self.follower.status(),
+            last_sequence: self.follower.last_sequence(),
+            registers_frozen: self.frozen.is_some(),
+            cycle: self.cycle,
+        }
+    }
+
+    /// S3: clears a latched protective stop; the program restarts (F0) if nothing else keeps it
+    /// stopped. Returns whether a stop was latched.
+    pub fn unlock_protective_stop(&mut self) -> bool {
+        let was = self.protective_stop.take().is_some();
+        self.update_program();
+        was
+    }
+
+    /// Raises a protective stop (fault injection): the robot halts, the program stops (F9).
+    pub fn raise_protective_stop(&mut self) {
+        self.raise(ProtectiveStopCause::Injected);
+    }
+
+    /// S4: presses (`true`) or releases (`false`) the emergency stop.
+    pub fn set_emergency_stop(&mut self, active: bool) {
+        self.emergency_stop = active;
+        self.update_program();
+    }
+
+    /// Stops (`true`) or restarts (`false`, from F0) the follower program (the `StopFollower`
+    /// fault). A stop halts the robot at once.
+    pub fn set_follower_stopped(&mut self, stopped: bool) {
+        self.follower_fault = stopped;
+        self.update_program();
+    }
+
+    /// Freezes (`true`: snapshot now; already frozen keeps the old snapshot) or thaws the
+    /// registers as seen over Modbus.
+    pub fn set_registers_frozen(&mut self, frozen: bool) {
+        if !frozen {
+            self.frozen = None;
+        } else if self.frozen.is_none() {
+            self.frozen = Some(Box::new(self.image()));
+        }
+    }
+
+    /// Teleports the TCP (tests, dataset generation). Joints follow by IK nearest the current
+    /// ones; returns `Ok(false)` if the pose is unreachable (joints kept). The twist and the
+    /// follower's state are kept.
+    pub fn set_tcp_pose(&mut self, pose: &Isometry3<f64>) -> Result<bool, UrError> {
+        finite("tcp pose translation", pose.translation.vector.as_slice())?;
+        finite("tcp pose rotation", pose.rotation.coords.as_slice())?;
+        self.pose = *pose;
+        match kinematics::inverse_nearest(pose, &self.joints) {
+            Some(q) => {
+                self.joints = q;
+                Ok(true)
+            }
+            None => Ok(false),
+        }
+    }
+
+    /// Teleports the arm to joint angles (radians); the TCP pose follows by forward kinematics.
+    pub fn set_joints(&mut self, q: &[f64; 6]) -> Result<(), UrError> {
+        finite("joints", q)?;
+        self.joints = *q;
+        self.pose = kinematics::forward(q);
+        Ok(())
+    }
+}

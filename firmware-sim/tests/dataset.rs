@@ -1,0 +1,146 @@
+//! Synthetic dataset generation: counts, labels on the grid, determinism across runs and thread
+//! counts, resuming after an interruption, and refusing to mix settings.
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::fs;
+use std::path::Path;
+
+use plyfollow_sim::camera::DepthImage;
+use plyfollow_sim::config::Resolved;
+use plyfollow_sim::dataset::grid::AxisRange;
+use plyfollow_sim::dataset::{self, DatasetError, RunOptions};
+
+fn tiny(threads: usize) -> Resolved {
+    common::with(|c| {
+        c.camera.preset = "nfov_2x2binned".into();
+        let d = &mut c.dataset;
+        d.grid.x = AxisRange::symmetric(0.03, 0.06); // 2 values
+        d.grid.y = AxisRange {
+            min: 0.0,
+            max: 0.03,
+            step: 0.03,
+        }; // 2
+        d.grid.z = AxisRange::symmetric(0.0, 0.03); // 1
+        d.grid.ry_deg = AxisRange::symmetric(0.0, 5.0); // 1
+        d.grid.rz_deg = AxisRange::symmetric(5.0, 10.0); // 2
+        d.fraction = 0.5; // 4 of 8 poses
+        d.shots = 2;
+        d.grasps = vec!["g1".into(), "g9".into()];
+        d.chunk_poses = 2; // 2 units per grasp
+        d.settle_max_s = 0.3;
+        d.threads = threads;
+    })
+}
+
+fn files(dir: &Path) -> BTreeMap<String, Vec<u8>> {
+    let mut m = BTreeMap::new();
+    for grasp in fs::read_dir(dir.join("frames")).unwrap() {
+        for f in fs::read_dir(grasp.unwrap().path()).unwrap() {
+            let p = f.unwrap().path();
+            m.insert(p.strip_prefix(dir).unwrap().display().to_string(), fs::read(&p).unwrap());
+        }
+    }
+    m.insert("labels.csv".into(), fs::read(dir.join("labels.csv")).unwrap());
+    m.insert("dataset.toml".into(), fs::read(dir.join("dataset.toml")).unwrap());
+    m
+}
+
+#[test]
+fn a_dataset_has_the_counts_the_labels_and_the_frames_it_says() {
+    let cfg = tiny(2);
+    let dir = tempdir("counts");
+    let r = dataset::generate(&cfg, &dir, RunOptions::default()).unwrap();
+    assert_eq!((r.units, r.units_done, r.frames_total, r.frames_written), (4, 4, 16, 16));
+    assert!(r.complete);
+    let rows = dataset::read_labels(&dir).unwrap();
+    assert_eq!(rows.len(), 16);
+    assert_eq!(
+        dataset::summary(&rows).into_iter().collect::<Vec<_>>(),
+        vec![("g1".into(), 8), ("g9".into(), 8)]
+    );
+    let text = fs::read_to_string(dir.join("labels.csv")).unwrap();
+    assert!(text.starts_with("frame,grasp,pose,shot,x,y,z,ry,rz\n"));
+    let grid = cfg.config.dataset.grid;
+    for row in &rows {
+        let (frame, d) = (&row.frame, &row.deformation);
+        assert!(row.shot < 2);
+        // The label is the grid pose: rest + offsets.
+        assert_eq!(*d, grid.deformation(row.pose, &cfg.rest));
+        assert!([-0.03, 0.03].iter().any(|x| (d.x - x).abs() < 1e-12));
+        let img = DepthImage::read_png(dir.join(frame)).unwrap();
+        assert_eq!((img.width, img.height), (320, 288));
+        assert!(img.valid_count() > 10_000, "{frame} shows the ply");
+    }
+    // Two shots of one pose differ only by noise.
+    let a = DepthImage::read_png(dir.join(&rows[0].frame)).unwrap();
+    let b = DepthImage::read_png(dir.join(&rows[1].frame)).unwrap();
+    assert_eq!((rows[0].pose, rows[0].shot, rows[1].shot), (rows[1].pose, 0, 1));
+    assert_ne!(a.data, b.data);
+    let man: dataset::DatasetManifest = toml::from_str(&fs::read_to_string(dir.join("dataset.toml")).unwrap()).unwrap();
+    assert_eq!((man.poses.grid_poses, man.poses.poses_per_grasp, man.poses.shots), (8, 4, 2));
+    assert_eq!(man.grasps.len(), 2);
+    assert_eq!(man.camera.intrinsics.width, 320);
+}
+
+#[test]
+fn generation_is_deterministic_for_any_thread_count_and_resumes_without_loss() {
+    let one = tempdir("one-thread");
+    dataset::generate(&tiny(1), &one, RunOptions::default()).unwrap();
+    let two = tempdir("two-threads");
+    dataset::generate(&tiny(2), &two, RunOptions::default()).unwrap();
+    let reference = files(&one);
+    assert!(files(&two) == reference, "1 and 2 threads write the same bytes");
+
+    // Interrupted after one unit, then resumed.
+    let part = tempdir("resumed");
+    let r = dataset::generate(
+        &tiny(1),
+        &part,
+        RunOptions {
+            max_units: Some(1),
+            ..RunOptions::default()
+        },
+    )
+    .unwrap();
+    assert!(!r.complete && r.units_done == 1 && !part.join("labels.csv").exists());
+    // A torn frame left behind by a kill is overwritten, not counted.
+    fs::write(part.join("frames/g9/999999-0.png.tmp"), b"torn").unwrap();
+    let r = dataset::generate(&tiny(2), &part, RunOptions::default()).unwrap();
+    assert_eq!((r.units_resumed, r.units_done, r.frames_written), (1, 3, 12));
+    assert!(r.complete);
+    fs::remove_file(part.join("frames/g9/999999-0.png.tmp")).unwrap();
+    assert!(files(&part) == reference, "a resumed dataset is the same as an uninterrupted one");
+    // Running again on a complete dataset does nothing.
+    let r = dataset::generate(&tiny(2), &part, RunOptions::default()).unwrap();
+    assert_eq!((r.units_done, r.frames_written, r.units_resumed), (0, 0, 4));
+}
+
+#[test]
+fn resuming_with_other_settings_is_refused_naming_the_key() {
+    let dir = tempdir("mismatch");
+    dataset::generate(
+        &tiny(2),
+        &dir,
+        RunOptions {
+            max_units: Some(1),
+            ..RunOptions::default()
+        },
+    )
+    .unwrap();
+    let mut other = tiny(2).config;
+    other.dataset.shots = 3;
+    let other = other.resolve(&common::config_dir().join("sim.toml")).unwrap();
+    let e = dataset::generate(&other, &dir, RunOptions::default()).unwrap_err();
+    assert!(matches!(&e, DatasetError::Mismatch { key, .. } if key == "poses.shots"), "{e}");
+    assert!(e.to_string().contains("dataset.toml"), "{e}");
+}
+
+fn tempdir(name: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("plyfollow-dataset-test-{}-{name}", std::process::id()));
+    let _ = fs::remove_dir_all(&d);
+    fs::create_dir_all(&d).unwrap();
+    d
+}

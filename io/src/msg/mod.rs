@@ -1,0 +1,4 @@
+//! Message codecs (DESIGN.md §4).
+
+pub mod depth;
+pub mod truth;
