@@ -476,6 +476,9 @@ fn write_png_bytes(
     let mut encoder = png::Encoder::new(BufWriter::new(file), width, height);
     encoder.set_color(color);
     encoder.set_depth(depth);
+    // fdeflate: about 25× faster than the default for depth images, files about 15 % larger
+    // (a dataset writes one per shot; see BENCHMARKS.md).
+    encoder.set_compression(png::Compression::Fast);
     let enc_err = |source| CameraError::PngEncode {
         path: path.to_path_buf(),
         source,

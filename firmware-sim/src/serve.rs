@@ -42,6 +42,9 @@ pub enum ServeError {
     /// The world failed.
     #[error("{0}")]
     World(#[from] SimError),
+    /// The Modbus server stopped.
+    #[error("the Modbus server stopped: {0}")]
+    ModbusStopped(String),
     /// The world thread died.
     #[error("the world thread stopped unexpectedly")]
     WorldThread,
@@ -105,7 +108,7 @@ pub async fn serve(cfg: Resolved, script: PersonScript, opts: ServeOptions) -> R
     let world = SimWorld::new(cfg, script, epoch_us)?;
     let period = Duration::from_micros(world.period_us());
     let (ur_state, link) = (world.ur(), world.link());
-    let server = tokio::spawn(ur::serve(listener, ur_state.clone(), link));
+    let mut server = tokio::spawn(ur::serve(listener, ur_state.clone(), link));
     info!(modbus = %local, prefix = keys.prefix(), rate_hz = 1.0 / period.as_secs_f64(), "plyfollow-sim serving");
 
     let depth_pub = session
@@ -189,15 +192,20 @@ pub async fn serve(cfg: Resolved, script: PersonScript, opts: ServeOptions) -> R
                     Err(e) => warn!(error = %e, "sim/fault: not a fault request (expected {{\"fault\": {{\"kind\": …}}, \"duration_s\": …}})"),
                 }
             },
-            r = async { server.is_finished() }, if server.is_finished() => { let _ = r; break Err(ServeError::WorldThread); }
+            r = &mut server => break Err(match r {
+                Ok(Ok(())) => ServeError::ModbusStopped("the server returned".into()),
+                Ok(Err(e)) => ServeError::ModbusStopped(e.to_string()),
+                Err(e) => ServeError::ModbusStopped(e.to_string()),
+            }),
         }
     };
     stop.store(true, Ordering::SeqCst);
     let world_result = world_thread.join().map_err(|_| ServeError::WorldThread)?;
     server.abort();
     let _ = session.close().await;
-    result?;
+    // The world's own error explains a stopped world thread better than the closed channel.
     let (steps, overruns) = world_result?;
+    result?;
     Ok(ServeReport {
         steps,
         frames,
