@@ -365,11 +365,11 @@ pub fn generate(cfg: &Resolved, out: &Path, opts: RunOptions) -> Result<Report, 
         ProgressBar::hidden()
     };
     bar.set_style(
-        ProgressStyle::with_template("{spinner} {msg} [{bar:40}] {pos}/{len} frames, {per_sec}, ETA {eta}")
+        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} frames, {elapsed} elapsed, ETA {eta}")
             .unwrap_or_else(|_| ProgressStyle::default_bar())
             .progress_chars("=> "),
     );
-    bar.set_message(format!("{} → {}", man.material.name, out.display()));
+    bar.set_message(man.material.name.clone());
     bar.set_position(frames_resumed as u64);
     let threads = if d.threads == 0 {
         std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
@@ -433,6 +433,9 @@ pub fn generate(cfg: &Resolved, out: &Path, opts: RunOptions) -> Result<Report, 
         bar.finish_with_message("done");
     } else {
         bar.abandon_with_message("interrupted: run again to resume");
+    }
+    if !bar.is_hidden() {
+        eprintln!();
     }
     Ok(Report {
         units: units.len(),
