@@ -29,6 +29,7 @@ pub mod filter;
 pub mod history;
 pub mod limits;
 pub mod params;
+pub mod preprocess;
 pub mod time;
 
 pub use controller::{
@@ -38,4 +39,7 @@ pub use controller::{
 pub use deform::{Axis, Deformation, PerAxis, PoseVec};
 pub use limits::Twist;
 pub use params::{Envelope, FilterKind, FilterParams, LimitParams, ParamError, Params, WatchdogParams};
+pub use preprocess::{
+    Crop, DynamicMask, MaskMode, MaskShape, PreprocessError, PreprocessParams, PreprocessStats, Preprocessor, StaticMask,
+};
 pub use time::{Duration, Instant};

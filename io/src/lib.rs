@@ -4,6 +4,7 @@
 //! Everything that crosses a process boundary is defined here once, so the simulator, the nodes
 //! and outside tools agree on it (DESIGN.md §4).
 
+pub mod estimator;
 pub mod keys;
 pub mod msg;
 pub mod zenoh_args;

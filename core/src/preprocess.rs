@@ -1,0 +1,639 @@
+//! Depth preprocessing: the paper's segmentation pipeline (its Figs. 5 and 9) into caller-provided
+//! buffers, without allocation. This is the only implementation: dataset preparation for training
+//! and the perception node both call it, so a model sees the same pixels in both.
+//!
+//! Steps, in order, for every pixel of the crop rectangle:
+//! 1. **Depth window**: a reading outside `[min_depth_mm, max_depth_mm]` becomes 0 (missing).
+//! 2. **Static mask** ([`StaticMask`]): fixed for a camera mounting. A pixel survives if it lies
+//!    inside every `keep` shape (when there are any) and outside every `remove` shape. Shapes are
+//!    rectangles, polygons (even-odd rule) and half-planes.
+//! 3. **Dynamic mask** ([`DynamicMask`]), per frame: the box spanned by AprilTag corners (keep the
+//!    inside: dataset acquisition), or the line through the person's two hand key points (zero
+//!    everything beyond it, i.e. on the side away from [`PreprocessParams::robot_side_px`]:
+//!    deployment).
+//! 4. **Crop** to [`Crop`].
+//! 5. **Resize** to the model's input by *masked area averaging*: an output pixel covers a
+//!    rectangle of the crop (its footprint, `crop/output` source pixels on each axis, with
+//!    fractional weights at the edges); its value is the coverage-weighted mean of the **valid**
+//!    (non-zero) source pixels in the footprint, and it is missing (0) when valid pixels cover less
+//!    than half of the footprint. So a missing pixel never drags a depth towards 0 (no bleeding into
+//!    valid pixels), and the silhouette of the valid region is kept at the output's resolution.
+//!    Up-sampling (footprints under one pixel) degenerates to nearest-neighbour.
+//! 6. **Units**: the output is `f32` metres, 0.0 = missing.
+//!
+//! Coordinates are image pixels with the OpenCV convention: pixel `(u, v)` (column, row) is the
+//! point `(u, v)`, `u` to the right, `v` down; so a rectangle `[u0, u1) × [v0, v1)` holds the
+//! pixels with `u0 <= u < u1`, `v0 <= v < v1`.
+//!
+//! Work per frame is bounded: one pass over the crop (masks are evaluated per row as spans), one
+//! pass of the separable resampling with at most [`MAX_TAPS`] taps per axis.
+
+use core::fmt;
+
+use heapless::Vec as HVec;
+use serde::{Deserialize, Serialize};
+
+/// The largest output side (pixels).
+pub const MAX_OUTPUT_SIDE: usize = 512;
+/// The largest down-scaling factor per axis (crop side / output side).
+pub const MAX_SCALE: f32 = 8.0;
+/// Source taps per output pixel and axis: enough for [`MAX_SCALE`] with fractional edges.
+pub const MAX_TAPS: usize = 10;
+/// The most shapes in a static mask.
+pub const MAX_SHAPES: usize = 16;
+/// The most vertices of a polygon, and the most AprilTag corners of a dynamic mask.
+pub const MAX_VERTICES: usize = 16;
+
+/// Whether a shape keeps what is inside it or removes it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MaskMode {
+    /// Pixels outside the shape are zeroed.
+    Keep,
+    /// Pixels inside the shape are zeroed.
+    Remove,
+}
+
+/// One shape of a static mask.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "shape", rename_all = "snake_case", deny_unknown_fields)]
+pub enum MaskShape {
+    /// The pixels `u0 <= u < u1`, `v0 <= v < v1`.
+    Rect {
+        /// Keep or remove the inside.
+        mode: MaskMode,
+        /// First column.
+        u0: u32,
+        /// First row.
+        v0: u32,
+        /// One past the last column.
+        u1: u32,
+        /// One past the last row.
+        v1: u32,
+    },
+    /// A polygon `[[u, v], …]` (even-odd rule, 3 to [`MAX_VERTICES`] vertices).
+    Polygon {
+        /// Keep or remove the inside.
+        mode: MaskMode,
+        /// The vertices, pixels.
+        vertices: HVec<[f32; 2], MAX_VERTICES>,
+    },
+    /// The pixels with `a·u + b·v + c >= 0` are kept, the others zeroed.
+    HalfPlane {
+        /// Coefficient of `u`.
+        a: f32,
+        /// Coefficient of `v`.
+        b: f32,
+        /// Constant.
+        c: f32,
+    },
+}
+
+/// A mask fixed for a camera mounting.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(transparent)]
+pub struct StaticMask {
+    /// The shapes.
+    pub shapes: HVec<MaskShape, MAX_SHAPES>,
+}
+
+/// A per-frame mask.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum DynamicMask {
+    /// No per-frame mask.
+    #[default]
+    None,
+    /// Keep the axis-aligned box spanned by AprilTag corners `[[u, v], …]` (at least 2).
+    TagBox {
+        /// The corners, pixels.
+        corners: HVec<[f32; 2], MAX_VERTICES>,
+    },
+    /// Zero everything beyond the line through the two hand key points (the side away from the
+    /// robot).
+    HandsLine {
+        /// One hand, pixels.
+        a: [f32; 2],
+        /// The other hand, pixels.
+        b: [f32; 2],
+    },
+}
+
+/// The crop rectangle in the input image.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Crop {
+    /// First column.
+    pub u0: u32,
+    /// First row.
+    pub v0: u32,
+    /// Width, pixels.
+    pub width: u32,
+    /// Height, pixels.
+    pub height: u32,
+}
+
+/// Everything preprocessing needs to know; recorded in a model's card.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PreprocessParams {
+    /// Nearest valid depth, mm.
+    pub min_depth_mm: u16,
+    /// Farthest valid depth, mm.
+    pub max_depth_mm: u16,
+    /// The static mask.
+    pub static_mask: StaticMask,
+    /// The crop rectangle; `None` = the whole image.
+    pub crop: Option<Crop>,
+    /// Output width, pixels.
+    pub output_width: u32,
+    /// Output height, pixels.
+    pub output_height: u32,
+    /// A pixel that is on the robot's side of the hands' line (e.g. where the gripper is seen).
+    pub robot_side_px: [f32; 2],
+}
+
+impl Default for PreprocessParams {
+    fn default() -> Self {
+        PreprocessParams {
+            min_depth_mm: 250,
+            max_depth_mm: 2000,
+            static_mask: StaticMask::default(),
+            crop: None,
+            output_width: 224,
+            output_height: 224,
+            robot_side_px: [256.0, 511.0],
+        }
+    }
+}
+
+/// Why preprocessing cannot run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PreprocessError {
+    /// A parameter is out of range.
+    Param {
+        /// The parameter.
+        param: &'static str,
+        /// What is wrong.
+        problem: &'static str,
+    },
+    /// A buffer has the wrong length.
+    BufferLength {
+        /// Which buffer.
+        buffer: &'static str,
+        /// The length needed.
+        expected: usize,
+        /// The length given.
+        found: usize,
+    },
+    /// The frame's size is not the one the preprocessor was built for.
+    FrameSize {
+        /// Expected width × height.
+        expected: (u32, u32),
+        /// Given width × height.
+        found: (u32, u32),
+    },
+    /// A dynamic mask is degenerate (too few corners, coincident hands, non-finite points).
+    DynamicMask {
+        /// What is wrong.
+        problem: &'static str,
+    },
+}
+
+impl fmt::Display for PreprocessError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            PreprocessError::Param { param, problem } => write!(f, "preprocessing parameter {param}: {problem}"),
+            PreprocessError::BufferLength { buffer, expected, found } => {
+                write!(f, "preprocessing buffer {buffer}: {found} elements, {expected} needed")
+            }
+            PreprocessError::FrameSize { expected, found } => {
+                write!(
+                    f,
+                    "frame is {}×{}, the preprocessor is set for {}×{}",
+                    found.0, found.1, expected.0, expected.1
+                )
+            }
+            PreprocessError::DynamicMask { problem } => write!(f, "dynamic mask: {problem}"),
+        }
+    }
+}
+
+impl core::error::Error for PreprocessError {}
+
+/// Source taps of one output pixel along one axis.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Tap {
+    start: u32,
+    len: u32,
+    total: f32,
+    w: [f32; MAX_TAPS],
+}
+
+const EMPTY_TAP: Tap = Tap {
+    start: 0,
+    len: 0,
+    total: 0.0,
+    w: [0.0; MAX_TAPS],
+};
+
+fn taps(src: u32, dst: u32, table: &mut [Tap; MAX_OUTPUT_SIDE]) {
+    let scale = src as f32 / dst as f32;
+    for (o, tap) in table.iter_mut().enumerate().take(dst as usize) {
+        let x0 = o as f32 * scale;
+        let x1 = ((o + 1) as f32 * scale).min(src as f32);
+        let first = libm::floorf(x0) as u32;
+        let last = (libm::ceilf(x1) as u32).clamp(first + 1, src);
+        let mut t = EMPTY_TAP;
+        t.start = first;
+        t.len = (last - first).min(MAX_TAPS as u32);
+        for k in 0..t.len {
+            let i = (first + k) as f32;
+            t.w[k as usize] = (x1.min(i + 1.0) - x0.max(i)).max(0.0);
+        }
+        t.total = t.w.iter().sum();
+        *tap = t;
+    }
+}
+
+/// What one frame gave.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct PreprocessStats {
+    /// Crop pixels that survived the window and the masks.
+    pub valid_input: u32,
+    /// Output pixels with a depth.
+    pub valid_output: u32,
+}
+
+/// A preprocessor set up for one input size and one set of parameters (the resampling tables are
+/// computed once, in [`Preprocessor::new`]).
+#[derive(Clone, Debug)]
+pub struct Preprocessor {
+    params: PreprocessParams,
+    width: u32,
+    height: u32,
+    crop: Crop,
+    x_taps: [Tap; MAX_OUTPUT_SIDE],
+    y_taps: [Tap; MAX_OUTPUT_SIDE],
+}
+
+fn finite2(p: &[f32; 2]) -> bool {
+    p[0].is_finite() && p[1].is_finite()
+}
+
+impl Preprocessor {
+    /// Checks the parameters against an input of `width × height` and builds the tables.
+    pub fn new(params: PreprocessParams, width: u32, height: u32) -> Result<Preprocessor, PreprocessError> {
+        let bad = |param, problem| Err(PreprocessError::Param { param, problem });
+        if width == 0 || height == 0 || width > 16_384 || height > 16_384 {
+            return bad("input size", "must be 1..=16384 pixels per side");
+        }
+        if params.min_depth_mm >= params.max_depth_mm {
+            return bad("min_depth_mm", "must be less than max_depth_mm");
+        }
+        let (ow, oh) = (params.output_width, params.output_height);
+        if ow == 0 || oh == 0 || ow as usize > MAX_OUTPUT_SIDE || oh as usize > MAX_OUTPUT_SIDE {
+            return bad("output_width/output_height", "must be 1..=512");
+        }
+        let crop = params.crop.unwrap_or(Crop {
+            u0: 0,
+            v0: 0,
+            width,
+            height,
+        });
+        if crop.width == 0 || crop.height == 0 {
+            return bad("crop", "width and height must be at least 1");
+        }
+        if crop.u0.checked_add(crop.width).is_none_or(|e| e > width) || crop.v0.checked_add(crop.height).is_none_or(|e| e > height) {
+            return bad("crop", "reaches outside the image");
+        }
+        if crop.width as f32 / ow as f32 > MAX_SCALE || crop.height as f32 / oh as f32 > MAX_SCALE {
+            return bad("crop", "more than 8× larger than the output on an axis");
+        }
+        if !finite2(&params.robot_side_px) {
+            return bad("robot_side_px", "not finite");
+        }
+        for shape in &params.static_mask.shapes {
+            match shape {
+                MaskShape::Rect { u0, v0, u1, v1, .. } if u1 <= u0 || v1 <= v0 => {
+                    return bad("static_mask", "a rect with u1 <= u0 or v1 <= v0");
+                }
+                MaskShape::Polygon { vertices, .. } if vertices.len() < 3 => {
+                    return bad("static_mask", "a polygon with fewer than 3 vertices");
+                }
+                MaskShape::Polygon { vertices, .. } if !vertices.iter().all(finite2) => {
+                    return bad("static_mask", "a polygon vertex is not finite");
+                }
+                MaskShape::HalfPlane { a, b, c } if !(a.is_finite() && b.is_finite() && c.is_finite()) || (*a == 0.0 && *b == 0.0) => {
+                    return bad("static_mask", "a half-plane needs finite a, b, c and (a, b) != (0, 0)");
+                }
+                _ => {}
+            }
+        }
+        let mut p = Preprocessor {
+            params,
+            width,
+            height,
+            crop,
+            x_taps: [EMPTY_TAP; MAX_OUTPUT_SIDE],
+            y_taps: [EMPTY_TAP; MAX_OUTPUT_SIDE],
+        };
+        taps(crop.width, ow, &mut p.x_taps);
+        taps(crop.height, oh, &mut p.y_taps);
+        Ok(p)
+    }
+
+    /// The parameters.
+    pub fn params(&self) -> &PreprocessParams {
+        &self.params
+    }
+
+    /// The crop rectangle in use.
+    pub fn crop(&self) -> Crop {
+        self.crop
+    }
+
+    /// Length of the scratch buffer [`Preprocessor::run`] needs (the crop's pixels).
+    pub fn scratch_len(&self) -> usize {
+        self.crop.width as usize * self.crop.height as usize
+    }
+
+    /// Length of the output (`output_width · output_height`).
+    pub fn output_len(&self) -> usize {
+        self.params.output_width as usize * self.params.output_height as usize
+    }
+
+    /// Preprocesses one frame of `width × height` millimetres (row-major, 0 = missing) into `out`
+    /// (metres, row-major, 0.0 = missing), using `scratch` for the masked crop.
+    pub fn run(
+        &self,
+        depth_mm: &[u16],
+        width: u32,
+        height: u32,
+        dynamic: &DynamicMask,
+        scratch: &mut [u16],
+        out: &mut [f32],
+    ) -> Result<PreprocessStats, PreprocessError> {
+        if (width, height) != (self.width, self.height) {
+            return Err(PreprocessError::FrameSize {
+                expected: (self.width, self.height),
+                found: (width, height),
+            });
+        }
+        let n = self.width as usize * self.height as usize;
+        check_len("depth", n, depth_mm.len())?;
+        check_len("scratch", self.scratch_len(), scratch.len())?;
+        check_len("out", self.output_len(), out.len())?;
+        let dynamic = Dynamic::new(dynamic, &self.params.robot_side_px)?;
+        let valid_input = self.mask_crop(depth_mm, &dynamic, scratch);
+        let valid_output = self.resample(scratch, out);
+        Ok(PreprocessStats { valid_input, valid_output })
+    }
+
+    /// Steps 1–4 into `scratch`.
+    fn mask_crop(&self, depth: &[u16], dynamic: &Dynamic, scratch: &mut [u16]) -> u32 {
+        let c = self.crop;
+        let (lo, hi) = (self.params.min_depth_mm, self.params.max_depth_mm);
+        let mut valid = 0;
+        for r in 0..c.height {
+            let v = c.v0 + r;
+            let (mut a, mut b) = (c.u0 as f32, (c.u0 + c.width) as f32);
+            // The surviving pixels of a row are one span [a, b) after keep-shapes that are convex
+            // per row (rect, half-plane, tag box, hands line); polygons and removals are tested
+            // per pixel inside that span.
+            let mut per_pixel = false;
+            for s in &self.params.static_mask.shapes {
+                match s {
+                    MaskShape::Rect {
+                        mode: MaskMode::Keep,
+                        u0,
+                        v0,
+                        u1,
+                        v1,
+                    } => {
+                        if v < *v0 || v >= *v1 {
+                            b = a;
+                        } else {
+                            a = a.max(*u0 as f32);
+                            b = b.min(*u1 as f32);
+                        }
+                    }
+                    MaskShape::HalfPlane { a: ca, b: cb, c: cc } => clip_half_plane(&mut a, &mut b, *ca, *cb * v as f32 + *cc),
+                    // Removed rects are zeroed per row below; only polygons need a per-pixel test.
+                    MaskShape::Rect {
+                        mode: MaskMode::Remove, ..
+                    } => {}
+                    MaskShape::Polygon { .. } => per_pixel = true,
+                }
+            }
+            dynamic.clip(v as f32, &mut a, &mut b);
+            let row_src = &depth[(v * self.width) as usize..][..self.width as usize];
+            let row_dst = &mut scratch[(r * c.width) as usize..][..c.width as usize];
+            let first = (libm::ceilf(a).clamp(c.u0 as f32, (c.u0 + c.width) as f32)) as u32;
+            let end = if b > a {
+                (libm::ceilf(b) as u32).min(c.u0 + c.width).max(first)
+            } else {
+                first
+            };
+            let (k0, k1) = ((first - c.u0) as usize, (end - c.u0) as usize);
+            row_dst[..k0].fill(0);
+            row_dst[k1..].fill(0);
+            for (dst, &d) in row_dst[k0..k1].iter_mut().zip(&row_src[first as usize..end as usize]) {
+                *dst = if d < lo || d > hi { 0 } else { d };
+            }
+            for shape in &self.params.static_mask.shapes {
+                if let MaskShape::Rect {
+                    mode: MaskMode::Remove,
+                    u0,
+                    v0,
+                    u1,
+                    v1,
+                } = shape
+                    && v >= *v0
+                    && v < *v1
+                {
+                    let lo_k = (*u0).clamp(c.u0, c.u0 + c.width) - c.u0;
+                    let hi_k = (*u1).clamp(c.u0, c.u0 + c.width) - c.u0;
+                    row_dst[lo_k as usize..hi_k as usize].fill(0);
+                }
+            }
+            if per_pixel {
+                for (k, dst) in row_dst.iter_mut().enumerate().take(k1).skip(k0) {
+                    if *dst != 0 && !self.static_pixel((c.u0 + k as u32) as f32, v as f32) {
+                        *dst = 0;
+                    }
+                }
+            }
+            valid += row_dst[k0..k1].iter().filter(|&&d| d != 0).count() as u32;
+        }
+        valid
+    }
+
+    /// Polygons at one pixel (rects and half-planes are applied per row).
+    fn static_pixel(&self, u: f32, v: f32) -> bool {
+        self.params.static_mask.shapes.iter().all(|s| match s {
+            MaskShape::Polygon { mode, vertices } => {
+                let inside = point_in_polygon(u, v, vertices);
+                inside == (*mode == MaskMode::Keep)
+            }
+            _ => true,
+        })
+    }
+
+    /// Step 5–6: masked area averaging into metres.
+    fn resample(&self, scratch: &[u16], out: &mut [f32]) -> u32 {
+        let (ow, oh) = (self.params.output_width as usize, self.params.output_height as usize);
+        let cw = self.crop.width as usize;
+        let mut valid = 0;
+        for (oy, ty) in self.y_taps.iter().enumerate().take(oh) {
+            for (ox, tx) in self.x_taps.iter().enumerate().take(ow) {
+                // Branch-free: a missing pixel adds its weight to the total only (and 0 to the sum).
+                let (mut sum, mut wv) = (0.0f32, 0.0f32);
+                let xs = tx.start as usize;
+                let xw = &tx.w[..tx.len as usize];
+                for (j, &wy) in ty.w[..ty.len as usize].iter().enumerate() {
+                    let row = &scratch[(ty.start as usize + j) * cw + xs..][..xw.len()];
+                    let (mut rs, mut rv) = (0.0f32, 0.0f32);
+                    for (&d, &wx) in row.iter().zip(xw) {
+                        rs += wx * f32::from(d);
+                        rv += if d != 0 { wx } else { 0.0 };
+                    }
+                    sum += wy * rs;
+                    wv += wy * rv;
+                }
+                let wt = tx.total * ty.total;
+                let o = &mut out[oy * ow + ox];
+                if wv > 0.0 && wv >= 0.5 * wt {
+                    *o = sum / wv * 1e-3;
+                    valid += 1;
+                } else {
+                    *o = 0.0;
+                }
+            }
+        }
+        valid
+    }
+}
+
+fn check_len(buffer: &'static str, expected: usize, found: usize) -> Result<(), PreprocessError> {
+    if expected == found {
+        Ok(())
+    } else {
+        Err(PreprocessError::BufferLength { buffer, expected, found })
+    }
+}
+
+/// Clips the span `[a, b)` of a row to `ca·u + k >= 0`.
+fn clip_half_plane(a: &mut f32, b: &mut f32, ca: f32, k: f32) {
+    if ca == 0.0 {
+        if k < 0.0 {
+            *b = *a;
+        }
+    } else if ca > 0.0 {
+        *a = a.max(-k / ca);
+    } else {
+        // u <= -k / ca, inclusive: the span is half-open, so step just past it.
+        *b = b.min(next_up(-k / ca));
+    }
+}
+
+/// The smallest f32 greater than `x` (for inclusive bounds on half-open spans).
+fn next_up(x: f32) -> f32 {
+    if x.is_nan() || x == f32::INFINITY {
+        return x;
+    }
+    if x == 0.0 {
+        return f32::from_bits(1);
+    }
+    let bits = x.to_bits();
+    f32::from_bits(if x > 0.0 { bits + 1 } else { bits - 1 })
+}
+
+fn point_in_polygon(u: f32, v: f32, vertices: &[[f32; 2]]) -> bool {
+    let mut inside = false;
+    let n = vertices.len();
+    let mut j = n - 1;
+    for i in 0..n {
+        let (pi, pj) = (vertices[i], vertices[j]);
+        if (pi[1] > v) != (pj[1] > v) && u < (pj[0] - pi[0]) * (v - pi[1]) / (pj[1] - pi[1]) + pi[0] {
+            inside = !inside;
+        }
+        j = i;
+    }
+    inside
+}
+
+/// A dynamic mask resolved into row spans.
+enum Dynamic {
+    None,
+    Box { u0: f32, u1: f32, v0: f32, v1: f32 },
+    Line { a: f32, b: f32, c: f32 },
+}
+
+impl Dynamic {
+    fn new(m: &DynamicMask, robot_side: &[f32; 2]) -> Result<Dynamic, PreprocessError> {
+        match m {
+            DynamicMask::None => Ok(Dynamic::None),
+            DynamicMask::TagBox { corners } => {
+                if corners.len() < 2 {
+                    return Err(PreprocessError::DynamicMask {
+                        problem: "a tag box needs at least 2 corners",
+                    });
+                }
+                if !corners.iter().all(finite2) {
+                    return Err(PreprocessError::DynamicMask {
+                        problem: "a tag corner is not finite",
+                    });
+                }
+                let (mut u0, mut u1, mut v0, mut v1) = (f32::INFINITY, f32::NEG_INFINITY, f32::INFINITY, f32::NEG_INFINITY);
+                for p in corners {
+                    u0 = u0.min(p[0]);
+                    u1 = u1.max(p[0]);
+                    v0 = v0.min(p[1]);
+                    v1 = v1.max(p[1]);
+                }
+                Ok(Dynamic::Box { u0, u1, v0, v1 })
+            }
+            DynamicMask::HandsLine { a, b } => {
+                if !finite2(a) || !finite2(b) {
+                    return Err(PreprocessError::DynamicMask {
+                        problem: "a hand key point is not finite",
+                    });
+                }
+                // The line's normal (a, b) and constant c, oriented so the robot's side is >= 0.
+                let (na, nb) = (-(b[1] - a[1]), b[0] - a[0]);
+                if na == 0.0 && nb == 0.0 {
+                    return Err(PreprocessError::DynamicMask {
+                        problem: "the two hand key points coincide",
+                    });
+                }
+                let nc = -(na * a[0] + nb * a[1]);
+                let s = if na * robot_side[0] + nb * robot_side[1] + nc >= 0.0 {
+                    1.0
+                } else {
+                    -1.0
+                };
+                Ok(Dynamic::Line {
+                    a: s * na,
+                    b: s * nb,
+                    c: s * nc,
+                })
+            }
+        }
+    }
+
+    fn clip(&self, v: f32, a: &mut f32, b: &mut f32) {
+        match *self {
+            Dynamic::None => {}
+            Dynamic::Box { u0, u1, v0, v1 } => {
+                if v < v0 || v > v1 {
+                    *b = *a;
+                } else {
+                    *a = a.max(u0);
+                    *b = b.min(next_up(u1));
+                }
+            }
+            Dynamic::Line { a: la, b: lb, c: lc } => clip_half_plane(a, b, la, lb * v + lc),
+        }
+    }
+}

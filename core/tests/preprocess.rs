@@ -1,0 +1,437 @@
+//! Depth preprocessing on small hand-computed images, one step at a time.
+#![allow(clippy::unwrap_used)]
+
+use heapless::Vec as HVec;
+use plyfollow_core::{Crop, DynamicMask, MaskMode, MaskShape, PreprocessError, PreprocessParams, Preprocessor, StaticMask};
+
+/// Runs the preprocessor on a `w × h` image and returns the output in millimetres (rounded), so
+/// expectations read like the input.
+fn run(params: PreprocessParams, w: u32, h: u32, img: &[u16], dynamic: &DynamicMask) -> Vec<u32> {
+    let p = Preprocessor::new(params, w, h).unwrap();
+    let mut scratch = vec![0u16; p.scratch_len()];
+    let mut out = vec![0f32; p.output_len()];
+    p.run(img, w, h, dynamic, &mut scratch, &mut out).unwrap();
+    out.iter().map(|m| (m * 1000.0).round() as u32).collect()
+}
+
+/// Same size in and out, wide window, no masks: only what a test sets.
+fn identity(w: u32, h: u32) -> PreprocessParams {
+    PreprocessParams {
+        min_depth_mm: 1,
+        max_depth_mm: 65535,
+        output_width: w,
+        output_height: h,
+        ..PreprocessParams::default()
+    }
+}
+
+fn shapes(list: Vec<MaskShape>) -> StaticMask {
+    StaticMask {
+        shapes: HVec::from_slice(&list).unwrap(),
+    }
+}
+
+fn poly(mode: MaskMode, v: &[[f32; 2]]) -> MaskShape {
+    MaskShape::Polygon {
+        mode,
+        vertices: HVec::from_slice(v).unwrap(),
+    }
+}
+
+#[test]
+fn the_depth_window_zeroes_what_is_outside_it_and_converts_to_metres() {
+    let params = PreprocessParams {
+        min_depth_mm: 200,
+        max_depth_mm: 2000,
+        ..identity(5, 1)
+    };
+    let p = Preprocessor::new(params, 5, 1).unwrap();
+    let (mut s, mut out) = (vec![0; 5], vec![0.0; 5]);
+    let stats = p
+        .run(&[0, 199, 200, 2000, 2001], 5, 1, &DynamicMask::None, &mut s, &mut out)
+        .unwrap();
+    assert_eq!(out, vec![0.0, 0.0, 0.2, 2.0, 0.0]);
+    assert_eq!((stats.valid_input, stats.valid_output), (2, 2));
+}
+
+#[test]
+fn static_rects_keep_and_remove() {
+    let img = vec![100u16; 5 * 4];
+    let keep = MaskShape::Rect {
+        mode: MaskMode::Keep,
+        u0: 1,
+        v0: 1,
+        u1: 4,
+        v1: 3,
+    };
+    let remove = MaskShape::Rect {
+        mode: MaskMode::Remove,
+        u0: 2,
+        v0: 0,
+        u1: 3,
+        v1: 4,
+    };
+    let out = run(
+        PreprocessParams {
+            static_mask: shapes(vec![keep, remove]),
+            ..identity(5, 4)
+        },
+        5,
+        4,
+        &img,
+        &DynamicMask::None,
+    );
+    #[rustfmt::skip]
+    let expected = vec![
+        0,   0, 0,   0, 0,
+        0, 100, 0, 100, 0,
+        0, 100, 0, 100, 0,
+        0,   0, 0,   0, 0,
+    ];
+    assert_eq!(out, expected);
+}
+
+#[test]
+fn a_half_plane_keeps_its_non_negative_side_inclusively() {
+    let img = vec![100u16; 4 * 3];
+    // u + v - 3 >= 0: the lower right triangle including the anti-diagonal u + v = 3.
+    let hp = MaskShape::HalfPlane { a: 1.0, b: 1.0, c: -3.0 };
+    let out = run(
+        PreprocessParams {
+            static_mask: shapes(vec![hp]),
+            ..identity(4, 3)
+        },
+        4,
+        3,
+        &img,
+        &DynamicMask::None,
+    );
+    #[rustfmt::skip]
+    assert_eq!(out, vec![
+        0,   0,   0, 100,
+        0,   0, 100, 100,
+        0, 100, 100, 100,
+    ]);
+    // The other orientation: -u + 1 >= 0 keeps u <= 1 (inclusive).
+    let hp = MaskShape::HalfPlane { a: -1.0, b: 0.0, c: 1.0 };
+    let out = run(
+        PreprocessParams {
+            static_mask: shapes(vec![hp]),
+            ..identity(4, 1)
+        },
+        4,
+        1,
+        &[5, 6, 7, 8],
+        &DynamicMask::None,
+    );
+    assert_eq!(out, vec![5, 6, 0, 0]);
+}
+
+#[test]
+fn masks_that_leave_nothing_of_a_row_or_start_outside_the_crop_are_fine() {
+    // u >= 10 on a 4-wide image: nothing survives; u <= -3: nothing; a keep-rect right of the
+    // crop: nothing; a tag box left of it: nothing.
+    let img = vec![100u16; 4 * 2];
+    for hp in [
+        MaskShape::HalfPlane { a: 1.0, b: 0.0, c: -10.0 },
+        MaskShape::HalfPlane { a: -1.0, b: 0.0, c: -3.0 },
+        MaskShape::Rect {
+            mode: MaskMode::Keep,
+            u0: 6,
+            v0: 0,
+            u1: 9,
+            v1: 2,
+        },
+    ] {
+        let out = run(
+            PreprocessParams {
+                static_mask: shapes(vec![hp.clone()]),
+                ..identity(4, 2)
+            },
+            4,
+            2,
+            &img,
+            &DynamicMask::None,
+        );
+        assert_eq!(out, vec![0; 8], "{hp:?}");
+    }
+    let left = DynamicMask::TagBox {
+        corners: HVec::from_slice(&[[-9.0, 0.0], [-5.0, 1.0]]).unwrap(),
+    };
+    assert_eq!(run(identity(4, 2), 4, 2, &img, &left), vec![0; 8]);
+    let right = DynamicMask::TagBox {
+        corners: HVec::from_slice(&[[50.0, 0.0], [60.0, 1.0]]).unwrap(),
+    };
+    assert_eq!(run(identity(4, 2), 4, 2, &img, &right), vec![0; 8]);
+}
+
+#[test]
+fn polygons_keep_or_remove_their_inside_by_the_even_odd_rule() {
+    let img = vec![100u16; 5 * 5];
+    // A diamond around (2, 2) with half-diagonal 1.5: pixels with |u-2| + |v-2| < 1.5.
+    let diamond = [[2.0, 0.5], [3.5, 2.0], [2.0, 3.5], [0.5, 2.0]];
+    let out = run(
+        PreprocessParams {
+            static_mask: shapes(vec![poly(MaskMode::Keep, &diamond)]),
+            ..identity(5, 5)
+        },
+        5,
+        5,
+        &img,
+        &DynamicMask::None,
+    );
+    #[rustfmt::skip]
+    assert_eq!(out, vec![
+        0,   0,   0,   0, 0,
+        0,   0, 100,   0, 0,
+        0, 100, 100, 100, 0,
+        0,   0, 100,   0, 0,
+        0,   0,   0,   0, 0,
+    ]);
+    let out = run(
+        PreprocessParams {
+            static_mask: shapes(vec![poly(MaskMode::Remove, &diamond)]),
+            ..identity(5, 5)
+        },
+        5,
+        5,
+        &img,
+        &DynamicMask::None,
+    );
+    assert_eq!(out.iter().filter(|&&d| d == 0).count(), 5);
+    assert_eq!(out[2 * 5 + 2], 0);
+}
+
+#[test]
+fn a_tag_box_keeps_the_box_spanned_by_the_corners() {
+    let img = vec![100u16; 6 * 4];
+    let corners = DynamicMask::TagBox {
+        corners: HVec::from_slice(&[[4.2, 0.9], [1.0, 2.0], [3.0, 2.5]]).unwrap(),
+    };
+    let out = run(identity(6, 4), 6, 4, &img, &corners);
+    // u in [1, 4.2], v in [0.9, 2.5]: columns 1..=4, rows 1..=2.
+    #[rustfmt::skip]
+    assert_eq!(out, vec![
+        0,   0,   0,   0,   0, 0,
+        0, 100, 100, 100, 100, 0,
+        0, 100, 100, 100, 100, 0,
+        0,   0,   0,   0,   0, 0,
+    ]);
+}
+
+#[test]
+fn the_hands_line_zeroes_the_persons_side() {
+    let img = vec![100u16; 4 * 4];
+    // Hands at (0, 1.5) and (3, 1.5): a horizontal line; the robot is seen at the bottom.
+    let hands = DynamicMask::HandsLine {
+        a: [0.0, 1.5],
+        b: [3.0, 1.5],
+    };
+    let params = PreprocessParams {
+        robot_side_px: [2.0, 3.0],
+        ..identity(4, 4)
+    };
+    let out = run(params.clone(), 4, 4, &img, &hands);
+    assert_eq!(out, [vec![0; 8], vec![100; 8]].concat());
+    // The order of the hands does not matter, the robot's side does.
+    let swapped = DynamicMask::HandsLine {
+        a: [3.0, 1.5],
+        b: [0.0, 1.5],
+    };
+    assert_eq!(run(params.clone(), 4, 4, &img, &swapped), [vec![0; 8], vec![100; 8]].concat());
+    let from_top = PreprocessParams {
+        robot_side_px: [2.0, 0.0],
+        ..params
+    };
+    assert_eq!(run(from_top, 4, 4, &img, &hands), [vec![100; 8], vec![0; 8]].concat());
+}
+
+#[test]
+fn the_crop_selects_a_window() {
+    let img: Vec<u16> = (1..=16).collect(); // 4×4, row-major 1..16
+    let params = PreprocessParams {
+        crop: Some(Crop {
+            u0: 1,
+            v0: 2,
+            width: 2,
+            height: 2,
+        }),
+        ..identity(2, 2)
+    };
+    assert_eq!(run(params, 4, 4, &img, &DynamicMask::None), vec![10, 11, 14, 15]);
+}
+
+#[test]
+fn resizing_averages_valid_pixels_only_and_keeps_the_silhouette() {
+    // 4×4 → 2×2: each output pixel averages a 2×2 block.
+    #[rustfmt::skip]
+    let img = vec![
+        1000, 1000,   800,    0,
+        1000,    0,     0,    0,
+        2000, 2000,  1200, 1300,
+           0,    0,  1400, 1500,
+    ];
+    let out = run(identity(2, 2), 4, 4, &img, &DynamicMask::None);
+    // 3 of 4 valid → mean of the valid (a 0 does not drag it down); 1 of 4 → missing;
+    // exactly half → kept; all valid → plain mean.
+    assert_eq!(out, vec![1000, 0, 2000, 1350]);
+}
+
+#[test]
+fn resizing_by_a_fractional_factor_weights_partial_coverage() {
+    // 3 → 2 columns: output 0 covers [0, 1.5): pixel 0 fully, pixel 1 half; output 1 covers
+    // [1.5, 3): pixel 1 half, pixel 2 fully.
+    let out = run(identity(2, 1), 3, 1, &[900, 1200, 1500], &DynamicMask::None);
+    assert_eq!(out, vec![1000, 1400]);
+    // A missing middle pixel: output 0 has valid coverage 1 of 1.5 (kept, value 900).
+    let out = run(identity(2, 1), 3, 1, &[900, 0, 1500], &DynamicMask::None);
+    assert_eq!(out, vec![900, 1500]);
+    // Up-sampling 2 → 4 repeats pixels (nearest).
+    let out = run(identity(4, 1), 2, 1, &[700, 0], &DynamicMask::None);
+    assert_eq!(out, vec![700, 700, 0, 0]);
+}
+
+#[test]
+fn the_whole_pipeline_in_order() {
+    // 8×8 of 1500 mm with a near object (100 mm) and a far one (5000 mm); remove the left
+    // column, crop the middle 4×4, resize to 2×2.
+    let mut img = vec![1500u16; 64];
+    img[2 * 8 + 2] = 100;
+    img[5 * 8 + 5] = 5000;
+    let params = PreprocessParams {
+        min_depth_mm: 250,
+        max_depth_mm: 2000,
+        static_mask: shapes(vec![MaskShape::Rect {
+            mode: MaskMode::Remove,
+            u0: 0,
+            v0: 0,
+            u1: 3,
+            v1: 8,
+        }]),
+        crop: Some(Crop {
+            u0: 2,
+            v0: 2,
+            width: 4,
+            height: 4,
+        }),
+        output_width: 2,
+        output_height: 2,
+        robot_side_px: [0.0, 0.0],
+    };
+    // Crop columns 2..6: column 2 is removed. Top-left block: columns 2–3 → only column 3 valid
+    // (2 of 4): kept. Bottom-right block holds the 5000 mm pixel (outside the window): 3 of 4.
+    assert_eq!(run(params, 8, 8, &img, &DynamicMask::None), vec![1500, 1500, 1500, 1500]);
+}
+
+#[test]
+fn bad_parameters_and_buffers_are_named_errors() {
+    let err = |p: PreprocessParams, w, h| Preprocessor::new(p, w, h).unwrap_err();
+    let e = err(
+        PreprocessParams {
+            min_depth_mm: 900,
+            max_depth_mm: 900,
+            ..PreprocessParams::default()
+        },
+        512,
+        512,
+    );
+    assert!(matches!(e, PreprocessError::Param { param: "min_depth_mm", .. }), "{e}");
+    let e = err(
+        PreprocessParams {
+            crop: Some(Crop {
+                u0: 400,
+                v0: 0,
+                width: 200,
+                height: 100,
+            }),
+            ..PreprocessParams::default()
+        },
+        512,
+        512,
+    );
+    assert!(e.to_string().contains("crop"), "{e}");
+    let e = err(
+        PreprocessParams {
+            output_width: 10,
+            ..PreprocessParams::default()
+        },
+        512,
+        512,
+    );
+    assert!(e.to_string().contains("8×"), "{e}");
+    let e = err(
+        PreprocessParams {
+            output_width: 1024,
+            ..PreprocessParams::default()
+        },
+        512,
+        512,
+    );
+    assert!(e.to_string().contains("output_width"), "{e}");
+    let e = err(
+        PreprocessParams {
+            static_mask: shapes(vec![poly(MaskMode::Keep, &[[0.0, 0.0], [1.0, f32::NAN], [2.0, 0.0]])]),
+            ..PreprocessParams::default()
+        },
+        512,
+        512,
+    );
+    assert!(e.to_string().contains("static_mask"), "{e}");
+
+    let p = Preprocessor::new(PreprocessParams::default(), 512, 512).unwrap();
+    let img = vec![1000u16; 512 * 512];
+    let mut s = vec![0u16; p.scratch_len()];
+    let mut out = vec![0f32; p.output_len()];
+    let e = p.run(&img, 320, 288, &DynamicMask::None, &mut s, &mut out).unwrap_err();
+    assert!(matches!(e, PreprocessError::FrameSize { .. }), "{e}");
+    let e = p.run(&img[1..], 512, 512, &DynamicMask::None, &mut s, &mut out).unwrap_err();
+    assert!(matches!(e, PreprocessError::BufferLength { buffer: "depth", .. }), "{e}");
+    let e = p.run(&img, 512, 512, &DynamicMask::None, &mut s, &mut out[1..]).unwrap_err();
+    assert!(matches!(e, PreprocessError::BufferLength { buffer: "out", .. }), "{e}");
+    let same = DynamicMask::HandsLine {
+        a: [5.0, 5.0],
+        b: [5.0, 5.0],
+    };
+    let e = p.run(&img, 512, 512, &same, &mut s, &mut out).unwrap_err();
+    assert!(matches!(e, PreprocessError::DynamicMask { .. }), "{e}");
+    // A valid run over the default 512×512 → 224×224.
+    let stats = p.run(&img, 512, 512, &DynamicMask::None, &mut s, &mut out).unwrap();
+    assert_eq!(stats.valid_output as usize, 224 * 224);
+    assert!(out.iter().all(|&m| (m - 1.0).abs() < 1e-6));
+}
+
+#[test]
+fn parameters_load_from_toml_with_shapes() {
+    let text = r#"
+min_depth_mm = 300
+max_depth_mm = 1800
+output_width = 224
+output_height = 224
+crop = { u0 = 32, v0 = 0, width = 448, height = 448 }
+robot_side_px = [256.0, 500.0]
+
+[[static_mask]]
+shape = "rect"
+mode = "remove"
+u0 = 200
+v0 = 440
+u1 = 312
+v1 = 512
+
+[[static_mask]]
+shape = "half_plane"
+a = 0.0
+b = 1.0
+c = -10.0
+
+[[static_mask]]
+shape = "polygon"
+mode = "keep"
+vertices = [[0.0, 0.0], [511.0, 0.0], [511.0, 511.0], [0.0, 511.0]]
+"#;
+    let p: PreprocessParams = toml::from_str(text).unwrap();
+    assert_eq!(p.static_mask.shapes.len(), 3);
+    assert!(Preprocessor::new(p, 512, 512).is_ok());
+    let bad = toml::from_str::<PreprocessParams>("[[static_mask]]\nshape = \"circle\"\n").unwrap_err();
+    assert!(bad.to_string().contains("circle"), "{bad}");
+}

@@ -1,0 +1,630 @@
+//! The deformation estimator: an ensemble of ONNX models run with tract.
+//!
+//! A model folder (DESIGN.md §6) holds `model.toml` (the card) and one or more ONNX members
+//! (`model.onnx`, or `member-0.onnx` …, or the files the card lists). Loading checks the card
+//! against every graph — input name, shape and element type, output shape `[1, 5]` — and builds
+//! one optimised runnable per member for the card's fixed input shape, with its own reusable
+//! state. Estimating runs the members in parallel (one worker thread per member, at most as many
+//! at once as there are cores), de-normalises each output (`value = output · scale + offset`)
+//! and returns the mean and the per-parameter standard deviation. A NaN or infinite output is an
+//! error for that frame, never a value.
+
+use std::path::{Path, PathBuf};
+use std::sync::mpsc;
+use std::sync::{Arc, Condvar, Mutex};
+use std::thread::JoinHandle;
+use std::time::Instant;
+
+use plyfollow_core::{Axis, Deformation, PerAxis, PreprocessParams};
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+use tract_onnx::pb;
+use tract_onnx::prelude::*;
+
+/// ONNX's element type code of `float`.
+const ONNX_FLOAT: i32 = 1;
+
+/// Why a model cannot be loaded or run.
+#[derive(Debug, Error)]
+pub enum EstimatorError {
+    /// A file could not be read.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// The card is not valid TOML for a model card (unknown field, wrong type, …).
+    #[error("{path}: {message}")]
+    Card {
+        /// The card.
+        path: PathBuf,
+        /// The parser's message, naming the key.
+        message: String,
+    },
+    /// A card value is out of range.
+    #[error("{path}: {field}: {problem}")]
+    CardValue {
+        /// The card.
+        path: PathBuf,
+        /// The key.
+        field: &'static str,
+        /// What is wrong.
+        problem: String,
+    },
+    /// A member named by the card (or the default `model.onnx`) does not exist.
+    #[error("{path}: missing model member (the card {card} names it)")]
+    MissingMember {
+        /// The member file.
+        path: PathBuf,
+        /// The card.
+        card: PathBuf,
+    },
+    /// The file is not an ONNX model tract can read (truncated, not ONNX, unsupported).
+    #[error("{path}: not a usable ONNX model: {message}")]
+    Onnx {
+        /// The file.
+        path: PathBuf,
+        /// tract's message.
+        message: String,
+    },
+    /// The graph disagrees with the card.
+    #[error("{path}: {field}: the card says {card}, the graph has {graph}")]
+    Mismatch {
+        /// The ONNX file.
+        path: PathBuf,
+        /// The card field, e.g. `input.name`.
+        field: &'static str,
+        /// The card's value.
+        card: String,
+        /// The graph's value.
+        graph: String,
+    },
+    /// The input has the wrong number of values.
+    #[error("input has {found} values, the model takes {expected} ({shape:?})")]
+    InputLength {
+        /// Values given.
+        found: usize,
+        /// Values expected.
+        expected: usize,
+        /// The input shape.
+        shape: [usize; 4],
+    },
+    /// A member gave a NaN or infinite output.
+    #[error("{member}: output {axis} is {value}: no estimate for this frame")]
+    NonFinite {
+        /// The member file.
+        member: String,
+        /// The output.
+        axis: Axis,
+        /// Its value.
+        value: f32,
+    },
+    /// tract failed while running a member.
+    #[error("{member}: inference failed: {message}")]
+    Run {
+        /// The member file.
+        member: String,
+        /// tract's message.
+        message: String,
+    },
+    /// A worker thread is gone (it panicked).
+    #[error("the worker of {member} stopped")]
+    Worker {
+        /// The member file.
+        member: String,
+    },
+}
+
+/// The model's input, as the card states it.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InputCard {
+    /// The graph's input name.
+    pub name: String,
+    /// `[1, 1, height, width]`.
+    pub shape: [usize; 4],
+    /// Element type: `f32`.
+    #[serde(default = "default_dtype")]
+    pub dtype: String,
+    /// Unit of the input values: `m`.
+    #[serde(default = "default_unit")]
+    pub unit: String,
+}
+
+fn default_dtype() -> String {
+    "f32".to_owned()
+}
+
+fn default_unit() -> String {
+    "m".to_owned()
+}
+
+/// The model's output, as the card states it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OutputCard {
+    /// Output order; must be `["x", "y", "z", "ry", "rz"]`.
+    pub order: [String; 5],
+    /// De-normalisation: `value = output · scale + offset`.
+    pub scale: [f64; 5],
+    /// De-normalisation offset.
+    pub offset: [f64; 5],
+}
+
+/// `model.toml`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelCard {
+    /// The model's name.
+    pub name: String,
+    /// What it is, in words.
+    #[serde(default)]
+    pub description: String,
+    /// Member files relative to the folder; empty: `model.onnx`, else `member-0.onnx`, `member-1.onnx`, ….
+    #[serde(default)]
+    pub members: Vec<String>,
+    /// The input.
+    pub input: InputCard,
+    /// The output.
+    pub output: OutputCard,
+    /// The preprocessing the model was trained with.
+    #[serde(default)]
+    pub preprocess: PreprocessParams,
+    /// The envelope it was trained on: smallest values.
+    #[serde(default)]
+    pub envelope_min: Option<Deformation>,
+    /// The envelope it was trained on: largest values.
+    #[serde(default)]
+    pub envelope_max: Option<Deformation>,
+    /// The dataset resolution (grid step).
+    #[serde(default)]
+    pub resolution: Option<PerAxis>,
+    /// Measured test errors (free-form tables of numbers).
+    #[serde(default)]
+    pub test_errors: Option<toml::Table>,
+}
+
+/// One frame's estimate.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EnsembleEstimate {
+    /// Mean over the members.
+    pub value: Deformation,
+    /// Per-parameter standard deviation over the members (population; 0 for one member).
+    pub spread: PerAxis,
+    /// Each member's de-normalised output.
+    pub members: Vec<Deformation>,
+    /// Wall time of the whole estimate, µs.
+    pub inference_us: u64,
+}
+
+struct Member {
+    path: PathBuf,
+    plan: Arc<TypedRunnableModel>,
+}
+
+struct Worker {
+    name: String,
+    tx: Option<mpsc::Sender<Arc<Tensor>>>,
+    rx: mpsc::Receiver<Result<[f32; 5], EstimatorError>>,
+    handle: Option<JoinHandle<()>>,
+}
+
+/// Limits how many members run at once.
+struct Gate {
+    free: Mutex<usize>,
+    cv: Condvar,
+}
+
+impl Gate {
+    fn run<T>(&self, f: impl FnOnce() -> T) -> T {
+        {
+            let mut n = self.free.lock().unwrap_or_else(|p| p.into_inner());
+            while *n == 0 {
+                n = self.cv.wait(n).unwrap_or_else(|p| p.into_inner());
+            }
+            *n -= 1;
+        }
+        let r = f();
+        *self.free.lock().unwrap_or_else(|p| p.into_inner()) += 1;
+        self.cv.notify_one();
+        r
+    }
+}
+
+/// A loaded model: its card (absent for a bare ONNX file) and its members.
+pub struct Estimator {
+    card: Option<ModelCard>,
+    shape: [usize; 4],
+    scale: [f64; 5],
+    offset: [f64; 5],
+    members: Vec<Member>,
+    workers: Vec<Worker>,
+    states: Vec<TypedSimpleState>,
+}
+
+fn read_proto(path: &Path) -> Result<pb::ModelProto, EstimatorError> {
+    let bytes = std::fs::read(path).map_err(|source| EstimatorError::Io {
+        path: path.to_owned(),
+        source,
+    })?;
+    onnx()
+        .proto_model_for_read(&mut bytes.as_slice())
+        .map_err(|e| EstimatorError::Onnx {
+            path: path.to_owned(),
+            message: format!("{e:#}"),
+        })
+}
+
+/// The first graph input that is not an initializer: name, element type, dims (None = symbolic).
+fn graph_input(proto: &pb::ModelProto, path: &Path) -> Result<(String, i32, Vec<Option<i64>>), EstimatorError> {
+    let graph = proto.graph.as_ref().ok_or_else(|| EstimatorError::Onnx {
+        path: path.to_owned(),
+        message: "no graph".into(),
+    })?;
+    let inits: std::collections::HashSet<&str> = graph.initializer.iter().map(|t| t.name.as_str()).collect();
+    let inputs: Vec<&pb::ValueInfoProto> = graph.input.iter().filter(|i| !inits.contains(i.name.as_str())).collect();
+    if inputs.len() != 1 {
+        return Err(EstimatorError::Mismatch {
+            path: path.to_owned(),
+            field: "input",
+            card: "one input".into(),
+            graph: format!("{} inputs", inputs.len()),
+        });
+    }
+    let input = inputs[0];
+    let (elem, dims) = match input.r#type.as_ref().and_then(|t| t.value.as_ref()) {
+        Some(pb::type_proto::Value::TensorType(t)) => {
+            let dims = t
+                .shape
+                .as_ref()
+                .map(|s| {
+                    s.dim
+                        .iter()
+                        .map(|d| match d.value {
+                            Some(pb::tensor_shape_proto::dimension::Value::DimValue(v)) => Some(v),
+                            _ => None,
+                        })
+                        .collect()
+                })
+                .unwrap_or_default();
+            (t.elem_type, dims)
+        }
+        _ => (0, Vec::new()),
+    };
+    Ok((input.name.clone(), elem, dims))
+}
+
+fn load_member(path: &Path, card: Option<&InputCard>, shape: [usize; 4]) -> Result<Member, EstimatorError> {
+    if !path.is_file() {
+        return Err(EstimatorError::Io {
+            path: path.to_owned(),
+            source: std::io::Error::new(std::io::ErrorKind::NotFound, "no such file"),
+        });
+    }
+    let proto = read_proto(path)?;
+    let (name, elem, dims) = graph_input(&proto, path)?;
+    let mismatch = |field, card: String, graph: String| EstimatorError::Mismatch {
+        path: path.to_owned(),
+        field,
+        card,
+        graph,
+    };
+    if let Some(card) = card
+        && card.name != name
+    {
+        return Err(mismatch("input.name", format!("{:?}", card.name), format!("{name:?}")));
+    }
+    if elem != ONNX_FLOAT {
+        return Err(mismatch("input.dtype", "f32".into(), format!("ONNX element type {elem}")));
+    }
+    let fits = dims.len() == 4 && dims.iter().zip(shape).all(|(d, s)| d.is_none_or(|d| d == s as i64));
+    if !fits {
+        let graph: Vec<String> = dims.iter().map(|d| d.map_or("?".to_owned(), |v| v.to_string())).collect();
+        return Err(mismatch("input.shape", format!("{shape:?}"), format!("[{}]", graph.join(", "))));
+    }
+    let onnx_err = |e: TractError| EstimatorError::Onnx {
+        path: path.to_owned(),
+        message: format!("{e:#}"),
+    };
+    let model = onnx()
+        .model_for_proto_model(&proto)
+        .and_then(|m| m.with_input_fact(0, f32::fact(shape).into()))
+        .and_then(|m| m.into_optimized())
+        .map_err(onnx_err)?;
+    let out = model.output_fact(0).map_err(onnx_err)?;
+    if model.outputs.len() != 1 || out.shape.as_concrete() != Some(&[1, 5][..]) || out.datum_type != f32::datum_type() {
+        return Err(mismatch(
+            "output",
+            "one f32 output of shape [1, 5]".into(),
+            format!(
+                "{} output(s), the first {:?} of {:?}",
+                model.outputs.len(),
+                out.shape,
+                out.datum_type
+            ),
+        ));
+    }
+    let plan = model.into_runnable().map_err(onnx_err)?;
+    Ok(Member {
+        path: path.to_owned(),
+        plan,
+    })
+}
+
+fn run_member(state: &mut TypedSimpleState, input: Tensor, name: &str) -> Result<[f32; 5], EstimatorError> {
+    let run_err = |e: TractError| EstimatorError::Run {
+        member: name.to_owned(),
+        message: format!("{e:#}"),
+    };
+    let out = state.run(tvec!(input.into())).map_err(run_err)?;
+    let view = out[0].to_plain_array_view::<f32>().map_err(run_err)?;
+    let mut v = [0f32; 5];
+    for (dst, src) in v.iter_mut().zip(view.iter()) {
+        *dst = *src;
+    }
+    if let Some((i, bad)) = v.iter().enumerate().find(|(_, x)| !x.is_finite()) {
+        return Err(EstimatorError::NonFinite {
+            member: name.to_owned(),
+            axis: Axis::ALL[i],
+            value: *bad,
+        });
+    }
+    Ok(v)
+}
+
+impl Estimator {
+    /// Loads a model folder: `model.toml` and its members.
+    pub fn load_dir(dir: &Path) -> Result<Estimator, EstimatorError> {
+        let card_path = dir.join("model.toml");
+        let text = std::fs::read_to_string(&card_path).map_err(|source| EstimatorError::Io {
+            path: card_path.clone(),
+            source,
+        })?;
+        let card: ModelCard = toml::from_str(&text).map_err(|e| EstimatorError::Card {
+            path: card_path.clone(),
+            message: e.to_string(),
+        })?;
+        let value = |field, problem: String| EstimatorError::CardValue {
+            path: card_path.clone(),
+            field,
+            problem,
+        };
+        if card.output.order.iter().map(String::as_str).ne(["x", "y", "z", "ry", "rz"]) {
+            return Err(value(
+                "output.order",
+                format!("{:?} must be [\"x\", \"y\", \"z\", \"ry\", \"rz\"]", card.output.order),
+            ));
+        }
+        if let Some(v) = card.output.scale.iter().chain(&card.output.offset).find(|v| !v.is_finite()) {
+            return Err(value("output.scale/offset", format!("{v} is not finite")));
+        }
+        if card.input.dtype != "f32" {
+            return Err(value("input.dtype", format!("{:?}: only \"f32\" is supported", card.input.dtype)));
+        }
+        if card.input.unit != "m" {
+            return Err(value("input.unit", format!("{:?}: only \"m\" is supported", card.input.unit)));
+        }
+        let s = card.input.shape;
+        if s[0] != 1 || s[1] != 1 || s[2] == 0 || s[3] == 0 {
+            return Err(value("input.shape", format!("{s:?} must be [1, 1, height, width]")));
+        }
+        if (card.preprocess.output_height as usize, card.preprocess.output_width as usize) != (s[2], s[3]) {
+            return Err(value(
+                "preprocess.output_width/output_height",
+                format!(
+                    "{}×{} differs from input.shape {}×{}",
+                    card.preprocess.output_width, card.preprocess.output_height, s[3], s[2]
+                ),
+            ));
+        }
+        let files: Vec<PathBuf> = if !card.members.is_empty() {
+            card.members.iter().map(|m| dir.join(m)).collect()
+        } else if dir.join("model.onnx").is_file() {
+            vec![dir.join("model.onnx")]
+        } else {
+            let found: Vec<PathBuf> = (0..)
+                .map(|i| dir.join(format!("member-{i}.onnx")))
+                .take_while(|p| p.is_file())
+                .collect();
+            if found.is_empty() { vec![dir.join("model.onnx")] } else { found }
+        };
+        for f in &files {
+            if !f.is_file() {
+                return Err(EstimatorError::MissingMember {
+                    path: f.clone(),
+                    card: card_path.clone(),
+                });
+            }
+        }
+        let members = files
+            .iter()
+            .map(|f| load_member(f, Some(&card.input), s))
+            .collect::<Result<Vec<_>, _>>()?;
+        let (scale, offset) = (card.output.scale, card.output.offset);
+        Estimator::new(Some(card), s, scale, offset, members)
+    }
+
+    /// Loads a bare ONNX file with an explicit input shape; outputs pass through un-normalised.
+    pub fn load_bare(path: &Path, shape: [usize; 4]) -> Result<Estimator, EstimatorError> {
+        let member = load_member(path, None, shape)?;
+        Estimator::new(None, shape, [1.0; 5], [0.0; 5], vec![member])
+    }
+
+    fn new(
+        card: Option<ModelCard>,
+        shape: [usize; 4],
+        scale: [f64; 5],
+        offset: [f64; 5],
+        members: Vec<Member>,
+    ) -> Result<Estimator, EstimatorError> {
+        let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+        let gate = Arc::new(Gate {
+            free: Mutex::new(cores),
+            cv: Condvar::new(),
+        });
+        let spawn_err = |m: &Member, e: TractError| EstimatorError::Run {
+            member: m.path.display().to_string(),
+            message: format!("{e:#}"),
+        };
+        let mut states = Vec::with_capacity(members.len());
+        let mut workers = Vec::new();
+        for m in &members {
+            states.push(m.plan.spawn().map_err(|e| spawn_err(m, e))?);
+        }
+        if members.len() > 1 {
+            for m in &members {
+                let mut state = m.plan.spawn().map_err(|e| spawn_err(m, e))?;
+                let (tx, in_rx) = mpsc::channel::<Arc<Tensor>>();
+                let (out_tx, rx) = mpsc::channel();
+                let name = m.path.display().to_string();
+                let gate = gate.clone();
+                let worker_name = name.clone();
+                let handle = std::thread::Builder::new()
+                    .name(format!(
+                        "estimator-{}",
+                        m.path.file_name().map(|f| f.to_string_lossy()).unwrap_or_default()
+                    ))
+                    .spawn(move || {
+                        while let Ok(input) = in_rx.recv() {
+                            let r = gate.run(|| run_member(&mut state, (*input).clone(), &worker_name));
+                            if out_tx.send(r).is_err() {
+                                break;
+                            }
+                        }
+                    })
+                    .map_err(|e| EstimatorError::Run {
+                        member: name.clone(),
+                        message: e.to_string(),
+                    })?;
+                workers.push(Worker {
+                    name,
+                    tx: Some(tx),
+                    rx,
+                    handle: Some(handle),
+                });
+            }
+        }
+        Ok(Estimator {
+            card,
+            shape,
+            scale,
+            offset,
+            members,
+            workers,
+            states,
+        })
+    }
+
+    /// The card (absent for a bare ONNX file).
+    pub fn card(&self) -> Option<&ModelCard> {
+        self.card.as_ref()
+    }
+
+    /// The input shape `[1, 1, height, width]`.
+    pub fn input_shape(&self) -> [usize; 4] {
+        self.shape
+    }
+
+    /// Number of members.
+    pub fn members(&self) -> usize {
+        self.members.len()
+    }
+
+    /// The member files.
+    pub fn member_paths(&self) -> Vec<PathBuf> {
+        self.members.iter().map(|m| m.path.clone()).collect()
+    }
+
+    fn tensor(&self, input: &[f32]) -> Result<Tensor, EstimatorError> {
+        let expected: usize = self.shape.iter().product();
+        if input.len() != expected {
+            return Err(EstimatorError::InputLength {
+                found: input.len(),
+                expected,
+                shape: self.shape,
+            });
+        }
+        Tensor::from_shape(&self.shape, input).map_err(|e| EstimatorError::Run {
+            member: "input".into(),
+            message: format!("{e:#}"),
+        })
+    }
+
+    fn combine(&self, raw: Vec<[f32; 5]>, started: Instant) -> EnsembleEstimate {
+        let members: Vec<Deformation> = raw
+            .iter()
+            .map(|r| {
+                let v: [f64; 5] = core::array::from_fn(|i| f64::from(r[i]) * self.scale[i] + self.offset[i]);
+                Deformation::from_array(v)
+            })
+            .collect();
+        let n = members.len() as f64;
+        let mean: [f64; 5] = core::array::from_fn(|i| members.iter().map(|m| m.to_array()[i]).sum::<f64>() / n);
+        let std: [f64; 5] = core::array::from_fn(|i| (members.iter().map(|m| (m.to_array()[i] - mean[i]).powi(2)).sum::<f64>() / n).sqrt());
+        EnsembleEstimate {
+            value: Deformation::from_array(mean),
+            spread: PerAxis::from_array(std),
+            members,
+            inference_us: started.elapsed().as_micros() as u64,
+        }
+    }
+
+    /// Estimates from one preprocessed input (`height · width` metres, row-major), running the
+    /// members in parallel.
+    pub fn estimate(&mut self, input: &[f32]) -> Result<EnsembleEstimate, EstimatorError> {
+        let started = Instant::now();
+        let tensor = self.tensor(input)?;
+        if self.workers.is_empty() {
+            return self.estimate_serial_from(tensor, started);
+        }
+        let shared = Arc::new(tensor);
+        for w in &self.workers {
+            let sent = w.tx.as_ref().is_some_and(|tx| tx.send(shared.clone()).is_ok());
+            if !sent {
+                return Err(EstimatorError::Worker { member: w.name.clone() });
+            }
+        }
+        // Collect every answer (so no stale one is left for the next frame), then report the
+        // first error.
+        let results: Vec<Result<[f32; 5], EstimatorError>> = self
+            .workers
+            .iter()
+            .map(|w| {
+                w.rx.recv()
+                    .unwrap_or_else(|_| Err(EstimatorError::Worker { member: w.name.clone() }))
+            })
+            .collect();
+        let raw = results.into_iter().collect::<Result<Vec<_>, _>>()?;
+        Ok(self.combine(raw, started))
+    }
+
+    /// Estimates running the members one after the other on this thread (for comparisons).
+    pub fn estimate_serial(&mut self, input: &[f32]) -> Result<EnsembleEstimate, EstimatorError> {
+        let started = Instant::now();
+        let tensor = self.tensor(input)?;
+        self.estimate_serial_from(tensor, started)
+    }
+
+    fn estimate_serial_from(&mut self, tensor: Tensor, started: Instant) -> Result<EnsembleEstimate, EstimatorError> {
+        let mut raw = Vec::with_capacity(self.members.len());
+        for (m, state) in self.members.iter().zip(self.states.iter_mut()) {
+            raw.push(run_member(state, tensor.clone(), &m.path.display().to_string())?);
+        }
+        Ok(self.combine(raw, started))
+    }
+}
+
+impl Drop for Estimator {
+    fn drop(&mut self) {
+        for w in &mut self.workers {
+            w.tx.take();
+        }
+        for w in &mut self.workers {
+            if let Some(h) = w.handle.take() {
+                let _ = h.join();
+            }
+        }
+    }
+}
