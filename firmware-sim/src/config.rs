@@ -247,6 +247,18 @@ pub struct Resolved {
     pub flange_to_r: Isometry3<f64>,
 }
 
+impl Resolved {
+    /// The TCP pose the robot starts at (`robot.initial_position_m`, `robot.initial_rotation_vector_rad`).
+    pub fn initial_tcp(&self) -> Isometry3<f64> {
+        let r = &self.config.robot;
+        PoseVec {
+            translation: r.initial_position_m,
+            rotation_vector: r.initial_rotation_vector_rad,
+        }
+        .to_isometry()
+    }
+}
+
 impl SimConfig {
     /// Reads and checks a file.
     pub fn load(path: &Path) -> Result<Resolved, ConfigError> {

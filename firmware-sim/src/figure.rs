@@ -1,7 +1,6 @@
 //! Pictures of what the camera sees: the ply at rest and under each kind of deformation.
 
-use nalgebra::Point3;
-use plyfollow_core::{Deformation, PoseVec};
+use plyfollow_core::Deformation;
 
 use crate::camera::{DepthImage, Renderer};
 use crate::config::Resolved;
@@ -24,12 +23,7 @@ pub const FIGURE_OFFSETS: [(&str, [f64; 5]); 7] = [
 /// Renders the ply, settled, at `rest + offset` for each offset, seen from the robot at its
 /// initial pose, with the configured sensor model and `seed`.
 pub fn render_offsets(cfg: &Resolved, offsets: &[(&str, [f64; 5])], seed: u64) -> Result<Vec<(String, Deformation, DepthImage)>, SimError> {
-    let r = &cfg.config.robot;
-    let tcp = PoseVec {
-        translation: r.initial_position_m,
-        rotation_vector: r.initial_rotation_vector_rad,
-    }
-    .to_isometry();
+    let tcp = cfg.initial_tcp();
     let r_w = tcp * cfg.flange_to_r;
     let camera = tcp * cfg.flange_to_camera;
     let mut renderer = Renderer::new(cfg.intrinsics)?;
@@ -48,9 +42,7 @@ pub fn render_offsets(cfg: &Resolved, offsets: &[(&str, [f64; 5])], seed: u64) -
         let h_w = r_w * d.to_pose();
         let mut ply = Ply::new(&cfg.material, &cfg.grasp, &cfg.config.ply.model, &r_w, &h_w)?;
         ply.settle(&r_w, &h_w, 6.0, cfg.config.dataset.settle_speed_m_s)?;
-        let (l, rr) = cfg.grasp.hands_u_m(cfg.material.width_m);
-        let hands = [h_w * Point3::new(l, 0.0, 0.0), h_w * Point3::new(rr, 0.0, 0.0)];
-        let body = body_cfg.meshes(&h_w, hands, cfg.config.world.floor_z_m);
+        let body = body_cfg.meshes(&h_w, cfg.grasp.hands_w(cfg.material.width_m, &h_w), cfg.config.world.floor_z_m);
         let meshes = scene(&ply, &floor, &body);
         let mut img = renderer.new_image();
         renderer.render(&camera, &meshes, &cfg.config.camera.sensor, seed, &mut img)?;

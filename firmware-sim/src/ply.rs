@@ -358,6 +358,13 @@ impl GraspConfig {
             (self.offset + 0.5 * self.spacing) * width_m,
         )
     }
+
+    /// The hands' points in W for H at `human_grasp` (on H's x axis, at [`GraspConfig::hands_u_m`]).
+    #[must_use]
+    pub fn hands_w(&self, width_m: f64, human_grasp: &Isometry3<f64>) -> [Point3<f64>; 2] {
+        let (l, r) = self.hands_u_m(width_m);
+        [human_grasp * Point3::new(l, 0.0, 0.0), human_grasp * Point3::new(r, 0.0, 0.0)]
+    }
 }
 
 /// Numerical settings of the ply model.

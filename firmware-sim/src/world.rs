@@ -16,7 +16,7 @@ use plyfollow_core::{Deformation, PoseVec};
 use plyfollow_io::{DepthFrame, DepthPixels, SimTruth};
 use thiserror::Error;
 
-use crate::camera::{CameraError, DepthImage, Mesh, OwnedMesh, Renderer, SensorModel, Surface};
+use crate::camera::{CameraError, DepthImage, Mesh, OwnedMesh, Renderer, Surface};
 use crate::config::Resolved;
 use crate::person::PersonScript;
 use crate::ply::{Ply, PlyError};
@@ -235,36 +235,12 @@ impl SimWorld {
         self.pending.len()
     }
 
-    /// The hands' positions in W for H at `h_w`.
-    pub fn hands(&self, h_w: &Isometry3<f64>) -> [Point3<f64>; 2] {
-        let (l, r) = self.cfg.grasp.hands_u_m(self.cfg.material.width_m);
-        [h_w * Point3::new(l, 0.0, 0.0), h_w * Point3::new(r, 0.0, 0.0)]
-    }
-
-    /// Renders the scene now into `out` through `sensor` (None: the configured one) with `seed`.
-    pub fn render_now(&mut self, sensor: Option<&SensorModel>, seed: u64, out: &mut DepthImage) -> Result<(), SimError> {
-        let tcp = self.lock_ur()?.tcp_pose();
-        let h_w = self.human_grasp_at(self.now_us);
-        let sensor = sensor.copied().unwrap_or(self.cfg.config.camera.sensor);
-        let body = self
-            .cfg
-            .config
-            .world
-            .body
-            .meshes(&h_w, self.hands(&h_w), self.cfg.config.world.floor_z_m);
-        let camera = tcp * self.cfg.flange_to_camera;
-        let meshes = scene(&self.ply, &self.floor, &body);
-        self.renderer.render(&camera, &meshes, &sensor, seed, out)?;
-        Ok(())
-    }
-
     fn expose(&mut self, tcp: &Isometry3<f64>, r_w: &Isometry3<f64>, h_w: &Isometry3<f64>) -> Result<(), SimError> {
-        let body = self
-            .cfg
-            .config
-            .world
-            .body
-            .meshes(h_w, self.hands(h_w), self.cfg.config.world.floor_z_m);
+        let body = self.cfg.config.world.body.meshes(
+            h_w,
+            self.cfg.grasp.hands_w(self.cfg.material.width_m, h_w),
+            self.cfg.config.world.floor_z_m,
+        );
         let camera = tcp * self.cfg.flange_to_camera;
         let seed = mix(self.cfg.config.seed, self.seq);
         let meshes = scene(&self.ply, &self.floor, &body);

@@ -465,12 +465,7 @@ impl<'a> Worker<'a> {
             source,
         })?;
         let image = renderer.new_image();
-        let r = &cfg.config.robot;
-        let tcp0 = plyfollow_core::PoseVec {
-            translation: r.initial_position_m,
-            rotation_vector: r.initial_rotation_vector_rad,
-        }
-        .to_isometry();
+        let tcp0 = cfg.initial_tcp();
         Ok(Worker {
             cfg,
             man,
@@ -507,11 +502,7 @@ impl<'a> Worker<'a> {
             visible: d.body_visible,
             ..self.cfg.config.world.body
         };
-        let (hl, hr) = grasp.hands_u_m(self.cfg.material.width_m);
-        let hands = [
-            self.h_w * nalgebra::Point3::new(hl, 0.0, 0.0),
-            self.h_w * nalgebra::Point3::new(hr, 0.0, 0.0),
-        ];
+        let hands = grasp.hands_w(self.cfg.material.width_m, &self.h_w);
         let body = body_cfg.meshes(&self.h_w, hands, self.cfg.config.world.floor_z_m);
         let mut lines = String::new();
         for (k, &pose) in unit.poses.iter().enumerate() {
