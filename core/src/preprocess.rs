@@ -256,6 +256,38 @@ fn taps(src: u32, dst: u32, table: &mut [Tap; MAX_OUTPUT_SIDE]) {
     }
 }
 
+/// Pads every tap of `table[..dst]` to the same length (the longest footprint), with zero weights,
+/// so that the horizontal pass runs one fixed-length kernel. A tap that would reach past `src` is
+/// moved left and its weights right (zeros in front). Adding `0·d = +0.0` to a non-negative sum
+/// leaves it unchanged, so the sums stay bit-identical to the unpadded ones; `total` is kept.
+fn pad_taps(src: u32, dst: u32, table: &mut [Tap; MAX_OUTPUT_SIDE]) -> usize {
+    let table = &mut table[..dst as usize];
+    let span = table.iter().map(|t| t.len).max().unwrap_or(1);
+    for t in table {
+        let shift = (t.start + span).saturating_sub(src);
+        let mut w = [0.0; MAX_TAPS];
+        w[shift as usize..][..t.len as usize].copy_from_slice(&t.w[..t.len as usize]);
+        t.w = w;
+        t.start -= shift;
+        t.len = span;
+    }
+    span as usize
+}
+
+/// The horizontal taps of two neighbouring output pixels, interleaved for the horizontal pass:
+/// `w[k] = [w0_k, w0_k, w1_k, w1_k]` multiplies `[depth, valid]` of pixel `start[0] + k` and of
+/// pixel `start[1] + k`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct TapPair {
+    start: [u32; 2],
+    w: [[f32; 4]; MAX_TAPS],
+}
+
+const EMPTY_PAIR: TapPair = TapPair {
+    start: [0; 2],
+    w: [[0.0; 4]; MAX_TAPS],
+};
+
 /// What one frame gave.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct PreprocessStats {
@@ -273,7 +305,11 @@ pub struct Preprocessor {
     width: u32,
     height: u32,
     crop: Crop,
-    x_taps: [Tap; MAX_OUTPUT_SIDE],
+    /// Horizontal taps by pairs of output pixels, all padded to `x_span` weights.
+    x_pairs: [TapPair; MAX_OUTPUT_SIDE / 2],
+    x_span: usize,
+    /// Each horizontal footprint's total weight.
+    x_total: [f32; MAX_OUTPUT_SIDE],
     y_taps: [Tap; MAX_OUTPUT_SIDE],
 }
 
@@ -335,10 +371,27 @@ impl Preprocessor {
             width,
             height,
             crop,
-            x_taps: [EMPTY_TAP; MAX_OUTPUT_SIDE],
+            x_pairs: [EMPTY_PAIR; MAX_OUTPUT_SIDE / 2],
+            x_span: 1,
+            x_total: [0.0; MAX_OUTPUT_SIDE],
             y_taps: [EMPTY_TAP; MAX_OUTPUT_SIDE],
         };
-        taps(crop.width, ow, &mut p.x_taps);
+        // The horizontal taps are built in the y table, then moved into pairs.
+        taps(crop.width, ow, &mut p.y_taps);
+        for (total, t) in p.x_total.iter_mut().zip(&p.y_taps) {
+            *total = t.total;
+        }
+        p.x_span = pad_taps(crop.width, ow, &mut p.y_taps);
+        for (pair, t) in p.x_pairs.iter_mut().zip(p.y_taps[..ow as usize].chunks(2)) {
+            // An odd output width leaves a last pair with one pixel: the other repeats its start
+            // with zero weights (computed, never used).
+            pair.start = [t[0].start, t.get(1).map_or(t[0].start, |t| t.start)];
+            for (k, w) in pair.w.iter_mut().enumerate() {
+                let w1 = t.get(1).map_or(0.0, |t| t.w[k]);
+                *w = [t[0].w[k], t[0].w[k], w1, w1];
+            }
+        }
+        p.y_taps = [EMPTY_TAP; MAX_OUTPUT_SIDE];
         taps(crop.height, oh, &mut p.y_taps);
         Ok(p)
     }
@@ -464,7 +517,8 @@ impl Preprocessor {
                     }
                 }
             }
-            valid += row_dst[k0..k1].iter().filter(|&&d| d != 0).count() as u32;
+            // A row has at most 16384 pixels, so a u16 count cannot overflow (and vectorises 8-wide).
+            valid += u32::from(row_dst[k0..k1].iter().fold(0u16, |n, &d| n + u16::from(d != 0)));
         }
         valid
     }
@@ -480,38 +534,105 @@ impl Preprocessor {
         })
     }
 
-    /// Step 5–6: masked area averaging into metres.
+    /// Step 5–6: masked area averaging into metres, separably: each crop row is first averaged
+    /// horizontally (once, into a two-row cache, as consecutive output rows share at most their
+    /// boundary rows), then the rows of an output pixel's footprint are summed with their vertical
+    /// weights, across the whole output row at once. The arithmetic is the per-pixel formula's,
+    /// in the same order (`Σ_j wy_j · Σ_k wx_k · d_jk`, each sum from 0.0 in tap order), so the
+    /// result is bit-identical to it.
     fn resample(&self, scratch: &[u16], out: &mut [f32]) -> u32 {
         let (ow, oh) = (self.params.output_width as usize, self.params.output_height as usize);
         let cw = self.crop.width as usize;
+        let pairs = &self.x_pairs[..ow.div_ceil(2)];
+        let x_total = &self.x_total[..ow];
+        // `[Σ wx·d, Σ wx·valid]` of two crop rows per output column (an even count: see
+        // `TapPair`), and `[Σ wy·…, Σ wy·…]` of the output row.
+        let mut hsv = [[[0.0f32; 2]; MAX_OUTPUT_SIDE]; 2];
+        let mut cached = [usize::MAX; 2];
+        let mut acc = [[0.0f32; 2]; MAX_OUTPUT_SIDE];
+        let acc = &mut acc[..ow];
+        let mut dv = [[0.0f32; 2]; H_SPAN];
         let mut valid = 0;
-        for (oy, ty) in self.y_taps.iter().enumerate().take(oh) {
-            for (ox, tx) in self.x_taps.iter().enumerate().take(ow) {
-                // Branch-free: a missing pixel adds its weight to the total only (and 0 to the sum).
-                let (mut sum, mut wv) = (0.0f32, 0.0f32);
-                let xs = tx.start as usize;
-                let xw = &tx.w[..tx.len as usize];
-                for (j, &wy) in ty.w[..ty.len as usize].iter().enumerate() {
-                    let row = &scratch[(ty.start as usize + j) * cw + xs..][..xw.len()];
-                    let (mut rs, mut rv) = (0.0f32, 0.0f32);
-                    for (&d, &wx) in row.iter().zip(xw) {
-                        rs += wx * f32::from(d);
-                        rv += if d != 0 { wx } else { 0.0 };
-                    }
-                    sum += wy * rs;
-                    wv += wy * rv;
+        for (ty, out_row) in self.y_taps[..oh].iter().zip(out.chunks_exact_mut(ow)) {
+            acc.fill([0.0; 2]);
+            for (j, &wy) in ty.w[..ty.len as usize].iter().enumerate() {
+                let r = ty.start as usize + j;
+                let slot = r % 2;
+                let hsv = &mut hsv[slot][..2 * pairs.len()];
+                if cached[slot] != r {
+                    horizontal(self.x_span, &scratch[r * cw..][..cw], pairs, &mut dv, hsv);
+                    cached[slot] = r;
                 }
-                let wt = tx.total * ty.total;
-                let o = &mut out[oy * ow + ox];
-                if wv > 0.0 && wv >= 0.5 * wt {
-                    *o = sum / wv * 1e-3;
-                    valid += 1;
-                } else {
-                    *o = 0.0;
+                for (a, h) in acc.iter_mut().zip(hsv.iter()) {
+                    a[0] += wy * h[0];
+                    a[1] += wy * h[1];
                 }
             }
+            let ty_total = ty.total;
+            let mut row_valid = 0u32;
+            for ((o, a), &tx_total) in out_row.iter_mut().zip(acc.iter()).zip(x_total) {
+                let (sum, wv) = (a[0], a[1]);
+                let wt = tx_total * ty_total;
+                let keep = (wv > 0.0) & (wv >= 0.5 * wt);
+                let m = sum / wv * 1e-3;
+                *o = if keep { m } else { 0.0 };
+                row_valid += u32::from(keep);
+            }
+            valid += row_valid;
         }
         valid
+    }
+}
+
+/// Output pixel pairs per chunk of the horizontal pass.
+const H_CHUNK: usize = 32;
+/// Crop pixels a chunk of the horizontal pass can read: `2·H_CHUNK` footprints of at most
+/// [`MAX_SCALE`] pixels, plus the padding of the first and last taps, with a margin for rounding.
+const H_SPAN: usize = 2 * H_CHUNK * MAX_SCALE as usize + 4 * MAX_TAPS;
+
+/// The horizontal pass over one crop row: `hsv[o] = [Σ_k wx_k · d_k, Σ_k wx_k · [d_k ≠ 0]]` over
+/// output pixel `o`'s (padded) taps, in tap order.
+fn horizontal(span: usize, row: &[u16], pairs: &[TapPair], dv: &mut [[f32; 2]; H_SPAN], hsv: &mut [[f32; 2]]) {
+    match span {
+        1 => horizontal_n::<1>(row, pairs, dv, hsv),
+        2 => horizontal_n::<2>(row, pairs, dv, hsv),
+        3 => horizontal_n::<3>(row, pairs, dv, hsv),
+        4 => horizontal_n::<4>(row, pairs, dv, hsv),
+        5 => horizontal_n::<5>(row, pairs, dv, hsv),
+        6 => horizontal_n::<6>(row, pairs, dv, hsv),
+        7 => horizontal_n::<7>(row, pairs, dv, hsv),
+        8 => horizontal_n::<8>(row, pairs, dv, hsv),
+        9 => horizontal_n::<9>(row, pairs, dv, hsv),
+        _ => horizontal_n::<MAX_TAPS>(row, pairs, dv, hsv),
+    }
+}
+
+fn horizontal_n<const N: usize>(row: &[u16], pairs: &[TapPair], dv: &mut [[f32; 2]; H_SPAN], hsv: &mut [[f32; 2]]) {
+    // The crop pixels a chunk reads, as `[depth, valid]` pairs of f32: `valid` is 1.0 or 0.0,
+    // and `w · 1.0 = w`, `w · 0.0 = +0.0` are exact, so `Σ w · valid` is the masked weight sum.
+    for (pairs, hsv) in pairs.chunks(H_CHUNK).zip(hsv.chunks_mut(2 * H_CHUNK)) {
+        let (Some(first), Some(last)) = (pairs.first(), pairs.last()) else {
+            continue;
+        };
+        let lo = first.start[0] as usize;
+        let src = &row[lo..last.start[0].max(last.start[1]) as usize + N];
+        let dv = &mut dv[..src.len()];
+        for (p, &d) in dv.iter_mut().zip(src) {
+            *p = [f32::from(d), if d != 0 { 1.0 } else { 0.0 }];
+        }
+        for (p, out) in pairs.iter().zip(hsv.chunks_exact_mut(2)) {
+            let a = &dv[p.start[0] as usize - lo..][..N];
+            let b = &dv[p.start[1] as usize - lo..][..N];
+            let mut s = [0.0f32; 4];
+            for ((a, b), w) in a.iter().zip(b).zip(&p.w[..N]) {
+                s[0] += w[0] * a[0];
+                s[1] += w[1] * a[1];
+                s[2] += w[2] * b[0];
+                s[3] += w[3] * b[1];
+            }
+            out[0] = [s[0], s[1]];
+            out[1] = [s[2], s[3]];
+        }
     }
 }
 

@@ -435,3 +435,94 @@ vertices = [[0.0, 0.0], [511.0, 0.0], [511.0, 511.0], [0.0, 511.0]]
     let bad = toml::from_str::<PreprocessParams>("[[static_mask]]\nshape = \"circle\"\n").unwrap_err();
     assert!(bad.to_string().contains("circle"), "{bad}");
 }
+
+/// The masked area averaging written out per output pixel (the formula of the module's docs, in
+/// its summation order: `Σ_j wy_j · Σ_k wx_k · d_jk`, each sum from 0.0 in tap order), on an image
+/// that needs no masking.
+fn area_average_reference(img: &[u16], w: usize, h: usize, ow: usize, oh: usize) -> Vec<f32> {
+    fn taps(src: usize, dst: usize) -> Vec<(usize, Vec<f32>, f32)> {
+        let scale = src as f32 / dst as f32;
+        (0..dst)
+            .map(|o| {
+                let x0 = o as f32 * scale;
+                let x1 = ((o + 1) as f32 * scale).min(src as f32);
+                let first = x0.floor() as usize;
+                let last = (x1.ceil() as usize).clamp(first + 1, src);
+                let ws: Vec<f32> = (first..last)
+                    .map(|i| (x1.min(i as f32 + 1.0) - x0.max(i as f32)).max(0.0))
+                    .collect();
+                let total = ws.iter().sum();
+                (first, ws, total)
+            })
+            .collect()
+    }
+    let (xt, yt) = (taps(w, ow), taps(h, oh));
+    let mut out = Vec::with_capacity(ow * oh);
+    for (ys, yw, ytot) in &yt {
+        for (xs, xw, xtot) in &xt {
+            let (mut sum, mut wv) = (0.0f32, 0.0f32);
+            for (j, &wy) in yw.iter().enumerate() {
+                let (mut rs, mut rv) = (0.0f32, 0.0f32);
+                for (k, &wx) in xw.iter().enumerate() {
+                    let d = img[(ys + j) * w + xs + k];
+                    rs += wx * f32::from(d);
+                    rv += if d != 0 { wx } else { 0.0 };
+                }
+                sum += wy * rs;
+                wv += wy * rv;
+            }
+            let wt = xtot * ytot;
+            out.push(if wv > 0.0 && wv >= 0.5 * wt { sum / wv * 1e-3 } else { 0.0 });
+        }
+    }
+    out
+}
+
+#[test]
+fn separable_resampling_is_bit_identical_to_the_per_pixel_formula() {
+    // Sizes around the implementation's edges: odd output widths (pixels are resampled in pairs),
+    // widths over one horizontal chunk (64 output pixels) and not a multiple of it, scale exactly
+    // 1, 2 and 8, fractional scales whose last footprint is shorter than the others (its taps are
+    // padded and moved left), and up-sampling.
+    let sizes = [
+        (1, 1, 1, 1),
+        (7, 5, 7, 5),
+        (64, 3, 32, 3),
+        (131, 9, 65, 4),
+        (200, 37, 129, 37),
+        (512, 21, 224, 9),
+        (448, 16, 224, 8),
+        (1000, 8, 125, 1),
+        (3, 2, 8, 5),
+        (50, 7, 127, 13),
+        (301, 299, 300, 123),
+    ];
+    let mut seed = 0x2545_f491_4f6c_dd1d_u64;
+    for (w, h, ow, oh) in sizes {
+        let img: Vec<u16> = (0..w * h)
+            .map(|_| {
+                seed ^= seed << 13;
+                seed ^= seed >> 7;
+                seed ^= seed << 17;
+                // About one pixel in five missing, the rest anywhere in the u16 range.
+                if seed.is_multiple_of(5) { 0 } else { (seed >> 16) as u16 | 1 }
+            })
+            .collect();
+        let params = PreprocessParams {
+            min_depth_mm: 1,
+            max_depth_mm: 65535,
+            output_width: ow,
+            output_height: oh,
+            ..PreprocessParams::default()
+        };
+        let p = Preprocessor::new(params, w, h).unwrap();
+        let mut scratch = vec![0u16; p.scratch_len()];
+        let mut out = vec![f32::NAN; p.output_len()];
+        let stats = p.run(&img, w, h, &DynamicMask::None, &mut scratch, &mut out).unwrap();
+        let expected = area_average_reference(&img, w as usize, h as usize, ow as usize, oh as usize);
+        let bits = |v: &[f32]| v.iter().map(|m| m.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&out), bits(&expected), "{w}×{h} → {ow}×{oh}");
+        assert_eq!(stats.valid_output as usize, expected.iter().filter(|&&m| m != 0.0).count());
+        assert_eq!(stats.valid_input as usize, img.iter().filter(|&&d| d != 0).count());
+    }
+}

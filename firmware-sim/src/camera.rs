@@ -28,7 +28,7 @@
 //! image, different seeds give different noise. The renderer allocates only in [`Renderer::new`].
 
 use std::fs::File;
-use std::io::{BufReader, BufWriter};
+use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
 use nalgebra::{Isometry3, Matrix3, Point2, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
@@ -400,41 +400,17 @@ impl DepthImage {
     /// Reads a 16-bit grayscale PNG written by [`DepthImage::write_png`] (or any 16UC1 PNG). Any
     /// other PNG format (8-bit, colour, alpha) or a non-PNG file is an error naming the path.
     pub fn read_png(path: impl AsRef<Path>) -> Result<DepthImage, CameraError> {
-        let path = path.as_ref();
-        let file = File::open(path).map_err(|source| CameraError::Io {
-            path: path.to_path_buf(),
-            source,
+        use plyfollow_io::depth_png::{self, DepthPngError};
+        let img = depth_png::read(path).map_err(|e| match e {
+            DepthPngError::Io { path, source } => CameraError::Io { path, source },
+            DepthPngError::Decode { path, source } => CameraError::PngDecode { path, source },
+            DepthPngError::Format { path, found } => CameraError::PngFormat { path, found },
         })?;
-        let decoder = png::Decoder::new(BufReader::new(file));
-        let decode_err = |source| CameraError::PngDecode {
-            path: path.to_path_buf(),
-            source,
-        };
-        let mut reader = decoder.read_info().map_err(decode_err)?;
-        let (color, depth) = {
-            let info = reader.info();
-            (info.color_type, info.bit_depth)
-        };
-        if color != png::ColorType::Grayscale || depth != png::BitDepth::Sixteen {
-            return Err(CameraError::PngFormat {
-                path: path.to_path_buf(),
-                found: format!("{color:?} with {depth:?} bit depth"),
-            });
-        }
-        let size = reader.output_buffer_size().ok_or_else(|| CameraError::PngFormat {
-            path: path.to_path_buf(),
-            found: "an image too large to decode".to_string(),
-        })?;
-        let mut buf = vec![0u8; size];
-        let out = reader.next_frame(&mut buf).map_err(decode_err)?;
-        let (width, height) = (out.width, out.height);
-        let n = width as usize * height as usize;
-        let bytes = buf.get(..2 * n).ok_or_else(|| CameraError::PngFormat {
-            path: path.to_path_buf(),
-            found: format!("{} bytes of pixel data for {width}x{height}", buf.len()),
-        })?;
-        let data = bytes.chunks_exact(2).map(|b| u16::from_be_bytes([b[0], b[1]])).collect();
-        Ok(DepthImage { width, height, data })
+        Ok(DepthImage {
+            width: img.width,
+            height: img.height,
+            data: img.data,
+        })
     }
 
     /// Writes an 8-bit RGB false-colour picture of the image (for figures): depths from `min_mm`

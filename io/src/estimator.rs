@@ -4,20 +4,29 @@
 //! (`model.onnx`, or `member-0.onnx` …, or the files the card lists). Loading checks the card
 //! against every graph — input name, shape and element type, output shape `[1, 5]` — and builds
 //! one optimised runnable per member for the card's fixed input shape, with its own reusable
-//! state. Estimating runs the members in parallel (one worker thread per member, at most as many
-//! at once as there are cores), de-normalises each output (`value = output · scale + offset`)
-//! and returns the mean and the per-parameter standard deviation. A NaN or infinite output is an
-//! error for that frame, never a value.
+//! state. Estimating runs the members in parallel (one single-threaded worker per member, by
+//! default all at once: on the 2-core benchmark machine three DenseNet-121 members all at once
+//! took 159–177 ms against 190–218 ms two at a time, see BENCHMARKS.md), de-normalises each
+//! output (`value = output · scale + offset`) and returns the mean and the per-parameter standard
+//! deviation. A single model instead uses tract's multithreaded matrix products on every core. A
+//! NaN or infinite output is an error for that frame, never a value.
+//!
+//! On AMD Zen 4 (family 25 with AVX-512) tract's 512-bit kernels are slower than its 256-bit ones
+//! (Zen 4 runs AVX-512 at half width): DenseNet-121 took 87–113 ms instead of 104–121 ms per
+//! member with them off. Unless `TRACT_CPU_ISA` is set (even to nothing), loading a model there
+//! turns them off and logs it.
 
 use std::path::{Path, PathBuf};
 use std::sync::mpsc;
-use std::sync::{Arc, Condvar, Mutex};
+use std::sync::{Arc, Condvar, Mutex, Once, OnceLock};
 use std::thread::JoinHandle;
 use std::time::Instant;
 
 use plyfollow_core::{Axis, Deformation, PerAxis, PreprocessParams};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
+use tracing::info;
+use tract_linalg::multithread::Executor;
 use tract_onnx::pb;
 use tract_onnx::prelude::*;
 
@@ -217,6 +226,44 @@ struct Gate {
     cv: Condvar,
 }
 
+static CPU_TUNING: OnceLock<Option<String>> = OnceLock::new();
+static TUNE: Once = Once::new();
+
+/// Whether this CPU is one where tract's AVX-512 kernels are known to be slower (AMD family 25,
+/// i.e. Zen 4, which runs 512-bit instructions at half width), from `/proc/cpuinfo`.
+fn half_width_avx512() -> bool {
+    let Ok(info) = std::fs::read_to_string("/proc/cpuinfo") else {
+        return false;
+    };
+    let field = |name: &str| {
+        info.lines()
+            .find(|l| l.split(':').next().is_some_and(|k| k.trim() == name))
+            .and_then(|l| l.split_once(':'))
+            .map(|(_, v)| v.trim().to_owned())
+    };
+    let amd = field("vendor_id").is_some_and(|v| v == "AuthenticAMD");
+    let zen4 = field("cpu family").is_some_and(|v| v == "25");
+    let avx512 = field("flags").is_some_and(|f| f.split_whitespace().any(|x| x == "avx512f"));
+    amd && zen4 && avx512
+}
+
+/// Applies the CPU tuning once per process, before tract first probes the CPU (see the module
+/// docs); returns what was done, if anything.
+pub fn cpu_tuning() -> Option<&'static str> {
+    TUNE.call_once(|| {
+        let done = if std::env::var_os("TRACT_CPU_ISA").is_none() && half_width_avx512() {
+            tract_linalg::knobs::TRACT_CPU_ISA.set(Some("-avx512f".to_owned()));
+            let what = "AMD Zen 4: tract's AVX-512 kernels off (TRACT_CPU_ISA=-avx512f; set TRACT_CPU_ISA to choose yourself)".to_owned();
+            info!("estimator: {what}");
+            Some(what)
+        } else {
+            None
+        };
+        let _ = CPU_TUNING.set(done);
+    });
+    CPU_TUNING.get().and_then(|d| d.as_deref())
+}
+
 impl Gate {
     fn run<T>(&self, f: impl FnOnce() -> T) -> T {
         {
@@ -236,12 +283,17 @@ impl Gate {
 /// A loaded model: its card (absent for a bare ONNX file) and its members.
 pub struct Estimator {
     card: Option<ModelCard>,
+    gate: Arc<Gate>,
     shape: [usize; 4],
     scale: [f64; 5],
     offset: [f64; 5],
     members: Vec<Member>,
     workers: Vec<Worker>,
     states: Vec<TypedSimpleState>,
+}
+
+fn cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
 fn read_proto(path: &Path) -> Result<pb::ModelProto, EstimatorError> {
@@ -296,7 +348,7 @@ fn graph_input(proto: &pb::ModelProto, path: &Path) -> Result<(String, i32, Vec<
     Ok((input.name.clone(), elem, dims))
 }
 
-fn load_member(path: &Path, card: Option<&InputCard>, shape: [usize; 4]) -> Result<Member, EstimatorError> {
+fn load_member(path: &Path, card: Option<&InputCard>, shape: [usize; 4], threads: usize) -> Result<Member, EstimatorError> {
     if !path.is_file() {
         return Err(EstimatorError::Io {
             path: path.to_owned(),
@@ -346,19 +398,23 @@ fn load_member(path: &Path, card: Option<&InputCard>, shape: [usize; 4]) -> Resu
             ),
         ));
     }
-    let plan = model.into_runnable().map_err(onnx_err)?;
+    let options = RunOptions {
+        executor: (threads > 1).then(|| Executor::multithread(threads)),
+        ..RunOptions::default()
+    };
+    let plan = model.into_runnable_with_options(&options).map_err(onnx_err)?;
     Ok(Member {
         path: path.to_owned(),
         plan,
     })
 }
 
-fn run_member(state: &mut TypedSimpleState, input: Tensor, name: &str) -> Result<[f32; 5], EstimatorError> {
+fn run_member(state: &mut TypedSimpleState, input: &Arc<Tensor>, name: &str) -> Result<[f32; 5], EstimatorError> {
     let run_err = |e: TractError| EstimatorError::Run {
         member: name.to_owned(),
         message: format!("{e:#}"),
     };
-    let out = state.run(tvec!(input.into())).map_err(run_err)?;
+    let out = state.run(tvec!(TValue::from_const(input.clone()))).map_err(run_err)?;
     let view = out[0].to_plain_array_view::<f32>().map_err(run_err)?;
     let mut v = [0f32; 5];
     for (dst, src) in v.iter_mut().zip(view.iter()) {
@@ -377,6 +433,7 @@ fn run_member(state: &mut TypedSimpleState, input: Tensor, name: &str) -> Result
 impl Estimator {
     /// Loads a model folder: `model.toml` and its members.
     pub fn load_dir(dir: &Path) -> Result<Estimator, EstimatorError> {
+        cpu_tuning();
         let card_path = dir.join("model.toml");
         let text = std::fs::read_to_string(&card_path).map_err(|source| EstimatorError::Io {
             path: card_path.clone(),
@@ -438,9 +495,11 @@ impl Estimator {
                 });
             }
         }
+        // One member: its matrix products on every core; several: one core each.
+        let threads = if files.len() == 1 { cores() } else { 1 };
         let members = files
             .iter()
-            .map(|f| load_member(f, Some(&card.input), s))
+            .map(|f| load_member(f, Some(&card.input), s, threads))
             .collect::<Result<Vec<_>, _>>()?;
         let (scale, offset) = (card.output.scale, card.output.offset);
         Estimator::new(Some(card), s, scale, offset, members)
@@ -448,7 +507,8 @@ impl Estimator {
 
     /// Loads a bare ONNX file with an explicit input shape; outputs pass through un-normalised.
     pub fn load_bare(path: &Path, shape: [usize; 4]) -> Result<Estimator, EstimatorError> {
-        let member = load_member(path, None, shape)?;
+        cpu_tuning();
+        let member = load_member(path, None, shape, cores())?;
         Estimator::new(None, shape, [1.0; 5], [0.0; 5], vec![member])
     }
 
@@ -459,9 +519,8 @@ impl Estimator {
         offset: [f64; 5],
         members: Vec<Member>,
     ) -> Result<Estimator, EstimatorError> {
-        let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
         let gate = Arc::new(Gate {
-            free: Mutex::new(cores),
+            free: Mutex::new(members.len()),
             cv: Condvar::new(),
         });
         let spawn_err = |m: &Member, e: TractError| EstimatorError::Run {
@@ -488,7 +547,7 @@ impl Estimator {
                     ))
                     .spawn(move || {
                         while let Ok(input) = in_rx.recv() {
-                            let r = gate.run(|| run_member(&mut state, (*input).clone(), &worker_name));
+                            let r = gate.run(|| run_member(&mut state, &input, &worker_name));
                             if out_tx.send(r).is_err() {
                                 break;
                             }
@@ -508,6 +567,7 @@ impl Estimator {
         }
         Ok(Estimator {
             card,
+            gate,
             shape,
             scale,
             offset,
@@ -515,6 +575,12 @@ impl Estimator {
             workers,
             states,
         })
+    }
+
+    /// Sets how many members may run at once (default: all of them); at least 1.
+    pub fn set_max_parallel(&mut self, n: usize) {
+        // No estimate runs while we hold `&mut self`: every member is idle.
+        *self.gate.free.lock().unwrap_or_else(|p| p.into_inner()) = n.max(1);
     }
 
     /// The card (absent for a bare ONNX file).
@@ -537,7 +603,7 @@ impl Estimator {
         self.members.iter().map(|m| m.path.clone()).collect()
     }
 
-    fn tensor(&self, input: &[f32]) -> Result<Tensor, EstimatorError> {
+    fn tensor(&self, input: &[f32]) -> Result<Arc<Tensor>, EstimatorError> {
         let expected: usize = self.shape.iter().product();
         if input.len() != expected {
             return Err(EstimatorError::InputLength {
@@ -546,10 +612,12 @@ impl Estimator {
                 shape: self.shape,
             });
         }
-        Tensor::from_shape(&self.shape, input).map_err(|e| EstimatorError::Run {
-            member: "input".into(),
-            message: format!("{e:#}"),
-        })
+        Tensor::from_shape(&self.shape, input)
+            .map(Arc::new)
+            .map_err(|e| EstimatorError::Run {
+                member: "input".into(),
+                message: format!("{e:#}"),
+            })
     }
 
     fn combine(&self, raw: Vec<[f32; 5]>, started: Instant) -> EnsembleEstimate {
@@ -579,7 +647,7 @@ impl Estimator {
         if self.workers.is_empty() {
             return self.estimate_serial_from(tensor, started);
         }
-        let shared = Arc::new(tensor);
+        let shared = tensor;
         for w in &self.workers {
             let sent = w.tx.as_ref().is_some_and(|tx| tx.send(shared.clone()).is_ok());
             if !sent {
@@ -600,6 +668,21 @@ impl Estimator {
         Ok(self.combine(raw, started))
     }
 
+    /// Runs member `index` alone on this thread and returns its raw (not de-normalised) output
+    /// (for benchmarks).
+    pub fn run_member(&mut self, index: usize, input: &[f32]) -> Result<[f32; 5], EstimatorError> {
+        let tensor = self.tensor(input)?;
+        let (m, state) = self
+            .members
+            .iter()
+            .zip(self.states.iter_mut())
+            .nth(index)
+            .ok_or_else(|| EstimatorError::Worker {
+                member: format!("member {index} (the model has {})", self.members.len()),
+            })?;
+        run_member(state, &tensor, &m.path.display().to_string())
+    }
+
     /// Estimates running the members one after the other on this thread (for comparisons).
     pub fn estimate_serial(&mut self, input: &[f32]) -> Result<EnsembleEstimate, EstimatorError> {
         let started = Instant::now();
@@ -607,10 +690,10 @@ impl Estimator {
         self.estimate_serial_from(tensor, started)
     }
 
-    fn estimate_serial_from(&mut self, tensor: Tensor, started: Instant) -> Result<EnsembleEstimate, EstimatorError> {
+    fn estimate_serial_from(&mut self, tensor: Arc<Tensor>, started: Instant) -> Result<EnsembleEstimate, EstimatorError> {
         let mut raw = Vec::with_capacity(self.members.len());
         for (m, state) in self.members.iter().zip(self.states.iter_mut()) {
-            raw.push(run_member(state, tensor.clone(), &m.path.display().to_string())?);
+            raw.push(run_member(state, &tensor, &m.path.display().to_string())?);
         }
         Ok(self.combine(raw, started))
     }

@@ -70,6 +70,11 @@ impl Keys {
     pub fn perception_estimate(&self) -> String {
         self.key("perception/estimate")
     }
+    /// The perception node's status (`PerceptionStatus` JSON; not in DESIGN.md §4's table, added
+    /// under the same prefix).
+    pub fn perception_status(&self) -> String {
+        self.key("perception/status")
+    }
     /// The robot's state (`RobotState` JSON).
     pub fn robot_state(&self) -> String {
         self.key("robot/state")

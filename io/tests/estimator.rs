@@ -7,32 +7,13 @@ use std::path::{Path, PathBuf};
 
 use plyfollow_io::estimator::{Estimator, EstimatorError};
 
-/// The fixture members: output_i = a_i · mean + b_i (make_fixtures.py).
-const MEMBERS: [([f64; 5], [f64; 5]); 3] = [
-    ([1.0, 2.0, -1.0, 0.5, 0.0], [0.0, 0.1, 0.2, -0.3, 0.4]),
-    ([1.1, 2.0, -1.0, 0.4, 0.1], [0.0, 0.1, 0.25, -0.3, 0.4]),
-    ([0.9, 2.0, -1.0, 0.6, -0.1], [0.0, 0.1, 0.15, -0.3, 0.4]),
-];
-const SCALE: [f64; 5] = [0.105, 0.105, 0.105, 0.349, 0.349];
-const OFFSET: [f64; 5] = [0.0, 0.6, 0.0, 0.0, 0.0];
-
-fn fixtures() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
-}
-
-fn expected(member: usize, mean: f64) -> [f64; 5] {
-    let (a, b) = MEMBERS[member];
-    core::array::from_fn(|i| (a[i] * mean + b[i]) * SCALE[i] + OFFSET[i])
-}
+mod common;
+use common::{MEMBERS, close, expected, fixtures};
 
 /// A depth image whose mean is `mean`, alternating ±0.25 around it (dyadic means keep the
 /// graph's f32 sum exact, so the answers are exact to f32 rounding).
 fn input(mean: f32) -> Vec<f32> {
     (0..224 * 224).map(|i| mean + if i % 2 == 0 { 0.25 } else { -0.25 }).collect()
-}
-
-fn close(a: [f64; 5], b: [f64; 5], tol: f64) -> bool {
-    a.iter().zip(b).all(|(x, y)| (x - y).abs() <= tol)
 }
 
 #[test]

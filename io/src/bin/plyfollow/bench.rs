@@ -1,0 +1,179 @@
+//! `plyfollow bench …`: speed measurements on this machine.
+
+use std::process::ExitCode;
+use std::time::Instant;
+
+use anyhow::Context;
+use indicatif::{ProgressBar, ProgressStyle};
+use plyfollow_io::Stats;
+use serde::Serialize;
+
+use crate::model::ModelArgs;
+
+/// What to benchmark.
+#[derive(Debug, clap::Subcommand)]
+pub enum Bench {
+    /// Per-member and ensemble latency of a model, serial vs parallel (min/median/p99, frames/s).
+    Estimator(EstimatorArgs),
+}
+
+/// `plyfollow bench estimator`.
+#[derive(Debug, clap::Args)]
+pub struct EstimatorArgs {
+    #[command(flatten)]
+    model: ModelArgs,
+    /// Timed runs per case.
+    #[arg(long, default_value_t = 30)]
+    runs: usize,
+    /// Untimed runs before each case.
+    #[arg(long, default_value_t = 3)]
+    warmup: usize,
+    /// Print the results as JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Serialize)]
+struct Row {
+    case: String,
+    min_ms: f64,
+    median_ms: f64,
+    p99_ms: f64,
+    frames_per_s: f64,
+}
+
+#[derive(Debug, Serialize)]
+struct Report {
+    model: String,
+    members: usize,
+    input_shape: [usize; 4],
+    cores: usize,
+    cpu_tuning: Option<String>,
+    runs: usize,
+    rows: Vec<Row>,
+}
+
+pub fn run(b: Bench) -> anyhow::Result<ExitCode> {
+    match b {
+        Bench::Estimator(args) => estimator(args),
+    }
+}
+
+/// A fixed, plausible input: a plane sloping from 0.8 to 1.2 m with a missing border.
+fn input(shape: [usize; 4]) -> Vec<f32> {
+    let (h, w) = (shape[2], shape[3]);
+    (0..h * w)
+        .map(|i| {
+            let (u, v) = (i % w, i / w);
+            if u < 4 || v < 4 {
+                0.0
+            } else {
+                0.8 + 0.4 * v as f32 / h as f32 + 0.01 * u as f32 / w as f32
+            }
+        })
+        .collect()
+}
+
+fn estimator(args: EstimatorArgs) -> anyhow::Result<ExitCode> {
+    anyhow::ensure!(args.runs > 0, "--runs must be at least 1");
+    let mut est = args.model.load()?;
+    let shape = est.input_shape();
+    let x = input(shape);
+    let n = est.members();
+    let names: Vec<String> = est
+        .member_paths()
+        .iter()
+        .map(|p| {
+            p.file_name()
+                .map_or_else(|| p.display().to_string(), |f| f.to_string_lossy().into_owned())
+        })
+        .collect();
+    let mut cases: Vec<(String, Case)> = (0..n).map(|i| (format!("{} alone", names[i]), Case::Member(i))).collect();
+    let cores = std::thread::available_parallelism().map_or(1, |c| c.get());
+    if n > 1 {
+        cases.push((format!("ensemble of {n}, serial"), Case::Serial));
+        cases.push((format!("ensemble of {n}, parallel (all at once)"), Case::Parallel(n)));
+        if cores < n {
+            cases.push((format!("ensemble of {n}, parallel ({cores} at once)"), Case::Parallel(cores)));
+        }
+    }
+    let total = (cases.len() * (args.runs + args.warmup)) as u64;
+    let bar = ProgressBar::new(total).with_style(
+        ProgressStyle::with_template("{msg:32} [{bar:30}] {pos}/{len} {elapsed_precise}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    let mut rows = Vec::new();
+    for (name, case) in &cases {
+        bar.set_message(name.clone());
+        let mut times = Vec::with_capacity(args.runs);
+        for k in 0..args.warmup + args.runs {
+            let t = Instant::now();
+            match case {
+                Case::Member(i) => est.run_member(*i, &x).map(|_| ()),
+                Case::Serial => est.estimate_serial(&x).map(|_| ()),
+                Case::Parallel(k) => {
+                    est.set_max_parallel(*k);
+                    est.estimate(&x).map(|_| ())
+                }
+            }
+            .with_context(|| format!("benchmark case {name}"))?;
+            if k >= args.warmup {
+                times.push(t.elapsed().as_secs_f64() * 1e3);
+            }
+            bar.inc(1);
+        }
+        let min = times.iter().copied().fold(f64::INFINITY, f64::min);
+        let s = Stats::of(&mut times);
+        rows.push(Row {
+            case: name.clone(),
+            min_ms: min,
+            median_ms: s.p50,
+            p99_ms: s.p99,
+            frames_per_s: 1e3 / s.p50,
+        });
+    }
+    bar.finish_and_clear();
+    est.set_max_parallel(n);
+    let report = Report {
+        model: est.card().map_or_else(|| "bare ONNX model".to_owned(), |c| c.name.clone()),
+        members: n,
+        input_shape: shape,
+        cores,
+        cpu_tuning: plyfollow_io::estimator::cpu_tuning().map(str::to_owned),
+        runs: args.runs,
+        rows,
+    };
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print_table(&report);
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+enum Case {
+    Member(usize),
+    Serial,
+    /// At most this many members at once.
+    Parallel(usize),
+}
+
+fn print_table(r: &Report) {
+    println!(
+        "{}: {} member(s), input {:?}, {} core(s), {} timed runs per case",
+        r.model, r.members, r.input_shape, r.cores, r.runs
+    );
+    if let Some(t) = &r.cpu_tuning {
+        println!("CPU tuning: {t}");
+    }
+    println!();
+    println!("| case | min ms | median ms | p99 ms | frames/s |");
+    println!("| --- | ---: | ---: | ---: | ---: |");
+    for row in &r.rows {
+        println!(
+            "| {} | {:.2} | {:.2} | {:.2} | {:.1} |",
+            row.case, row.min_ms, row.median_ms, row.p99_ms, row.frames_per_s
+        );
+    }
+}

@@ -1,0 +1,231 @@
+//! `plyfollow estimate`: one estimate per depth PNG or raw model input.
+
+use std::fs::File;
+use std::io::{BufReader, Write};
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Instant;
+
+use anyhow::{Context, bail};
+use plyfollow_core::{Deformation, DynamicMask, PerAxis, Preprocessor};
+use plyfollow_io::depth_png;
+use plyfollow_io::estimator::{EnsembleEstimate, Estimator};
+use serde::Serialize;
+
+use crate::model::ModelArgs;
+
+/// `plyfollow estimate`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    #[command(flatten)]
+    model: ModelArgs,
+    /// 16-bit grayscale depth PNGs in millimetres (0 = no reading), preprocessed as the model
+    /// card says.
+    #[arg(value_name = "FRAME.png")]
+    frames: Vec<PathBuf>,
+    /// A raw model input (.npy, float32, shape [1, 1, H, W] or [H, W], metres), fed to the
+    /// model as it is (no preprocessing). Repeatable.
+    #[arg(long, value_name = "INPUT.npy")]
+    raw: Vec<PathBuf>,
+    /// One JSON object per input, one per line.
+    #[arg(long)]
+    json: bool,
+}
+
+/// One line of `--json` output.
+#[derive(Debug, Serialize)]
+struct Line<'a> {
+    input: &'a Path,
+    /// Whether the values are de-normalised by a model card (false for a bare ONNX file).
+    de_normalised: bool,
+    value: Deformation,
+    spread: PerAxis,
+    members: &'a [Deformation],
+    valid_fraction: Option<f64>,
+    preprocess_us: Option<u64>,
+    inference_us: u64,
+}
+
+/// Preprocessing for one frame size (rebuilt when the size changes).
+struct Prep {
+    size: (u32, u32),
+    pre: Preprocessor,
+    scratch: Vec<u16>,
+    out: Vec<f32>,
+}
+
+pub fn run(args: Args) -> anyhow::Result<ExitCode> {
+    if args.frames.is_empty() && args.raw.is_empty() {
+        bail!("nothing to estimate: give depth PNGs, or --raw INPUT.npy");
+    }
+    let mut est = args.model.load()?;
+    let mut prep: Option<Prep> = None;
+    let mut failures = 0usize;
+    let stdout = std::io::stdout();
+    let mut out = stdout.lock();
+    for path in &args.frames {
+        match estimate_png(&mut est, &mut prep, path) {
+            Ok((e, valid, pre_us)) => print(&mut out, &est, path, &e, Some(valid), Some(pre_us), args.json)?,
+            Err(e) => {
+                failures += 1;
+                eprintln!("error: {e:#}");
+            }
+        }
+    }
+    for path in &args.raw {
+        match read_npy(path, est.input_shape())
+            .and_then(|input| est.estimate(&input).with_context(|| format!("{}: no estimate", path.display())))
+        {
+            Ok(e) => print(&mut out, &est, path, &e, None, None, args.json)?,
+            Err(e) => {
+                failures += 1;
+                eprintln!("error: {e:#}");
+            }
+        }
+    }
+    if failures > 0 {
+        eprintln!("{failures} of {} inputs gave no estimate", args.frames.len() + args.raw.len());
+        return Ok(ExitCode::FAILURE);
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn estimate_png(est: &mut Estimator, prep: &mut Option<Prep>, path: &Path) -> anyhow::Result<(EnsembleEstimate, f64, u64)> {
+    let Some(card) = est.card() else {
+        bail!(
+            "{}: a bare ONNX model has no card with preprocessing parameters: give its input as --raw INPUT.npy, or use a model folder",
+            path.display()
+        );
+    };
+    let img = depth_png::read(path)?;
+    let started = Instant::now();
+    let size = (img.width, img.height);
+    if prep.as_ref().is_none_or(|p| p.size != size) {
+        let pre = Preprocessor::new(card.preprocess.clone(), img.width, img.height).map_err(|e| {
+            anyhow::anyhow!(
+                "{}: the model card's preprocessing does not fit this {}×{} frame: {e}",
+                path.display(),
+                size.0,
+                size.1
+            )
+        })?;
+        *prep = Some(Prep {
+            size,
+            scratch: vec![0; pre.scratch_len()],
+            out: vec![0.0; pre.output_len()],
+            pre,
+        });
+    }
+    let Some(p) = prep.as_mut() else {
+        bail!("internal: no preprocessor")
+    };
+    let stats = p
+        .pre
+        .run(&img.data, size.0, size.1, &DynamicMask::None, &mut p.scratch, &mut p.out)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let pre_us = started.elapsed().as_micros() as u64;
+    let valid = f64::from(stats.valid_output) / p.out.len() as f64;
+    if valid < 0.2 {
+        tracing::warn!(
+            "{}: only {:.1} % of the model input is valid depth: check the depth window and the masks",
+            path.display(),
+            100.0 * valid
+        );
+    }
+    let e = est.estimate(&p.out).with_context(|| format!("{}: no estimate", path.display()))?;
+    Ok((e, valid, pre_us))
+}
+
+/// Reads a float32 `.npy` of `shape` (or of its last two dimensions).
+fn read_npy(path: &Path, shape: [usize; 4]) -> anyhow::Result<Vec<f32>> {
+    let file = File::open(path).with_context(|| format!("{}: cannot open", path.display()))?;
+    let npy = npyz::NpyFile::new(BufReader::new(file)).with_context(|| format!("{}: not a .npy file", path.display()))?;
+    let dims: Vec<usize> = npy.shape().iter().map(|&d| d as usize).collect();
+    let fits = dims == shape || dims == shape[2..];
+    if !fits {
+        bail!(
+            "{}: array shape {dims:?}, the model takes {shape:?} (or [{}, {}])",
+            path.display(),
+            shape[2],
+            shape[3]
+        );
+    }
+    let dtype = npy.dtype();
+    let is_f32 = matches!(&dtype, npyz::DType::Plain(t) if t.type_char() == npyz::TypeChar::Float && t.size_field() == 4);
+    if !is_f32 {
+        bail!("{}: dtype {}, the model takes float32", path.display(), dtype.descr());
+    }
+    let data: Vec<f32> = npy.into_vec().with_context(|| format!("{}: reading the array", path.display()))?;
+    if let Some((i, v)) = data.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+        bail!("{}: element {i} is {v}: inputs must be finite (0 = no reading)", path.display());
+    }
+    Ok(data)
+}
+
+fn print(
+    out: &mut impl Write,
+    est: &Estimator,
+    path: &Path,
+    e: &EnsembleEstimate,
+    valid: Option<f64>,
+    pre_us: Option<u64>,
+    json: bool,
+) -> anyhow::Result<()> {
+    let de_normalised = est.card().is_some();
+    if json {
+        let line = Line {
+            input: path,
+            de_normalised,
+            value: e.value,
+            spread: e.spread,
+            members: &e.members,
+            valid_fraction: valid,
+            preprocess_us: pre_us,
+            inference_us: e.inference_us,
+        };
+        writeln!(out, "{}", serde_json::to_string(&line)?)?;
+        return Ok(());
+    }
+    let v = e.value;
+    if de_normalised {
+        let s = e.spread;
+        write!(
+            out,
+            "{}: x {:+.1} mm  y {:+.1} mm  z {:+.1} mm  ry {:+.2}°  rz {:+.2}°",
+            path.display(),
+            v.x * 1e3,
+            v.y * 1e3,
+            v.z * 1e3,
+            v.ry.to_degrees(),
+            v.rz.to_degrees()
+        )?;
+        if e.members.len() > 1 {
+            write!(
+                out,
+                "  (spread of {} members: {:.1} {:.1} {:.1} mm, {:.2}° {:.2}°)",
+                e.members.len(),
+                s.x * 1e3,
+                s.y * 1e3,
+                s.z * 1e3,
+                s.ry.to_degrees(),
+                s.rz.to_degrees()
+            )?;
+        }
+    } else {
+        write!(
+            out,
+            "{}: raw outputs (bare model, not de-normalised) [{:+.6}, {:+.6}, {:+.6}, {:+.6}, {:+.6}]",
+            path.display(),
+            v.x,
+            v.y,
+            v.z,
+            v.ry,
+            v.rz
+        )?;
+    }
+    if let Some(valid) = valid {
+        write!(out, "  valid {:.0} %", 100.0 * valid)?;
+    }
+    writeln!(out, "  {:.1} ms", e.inference_us as f64 / 1e3)?;
+    Ok(())
+}

@@ -1,0 +1,56 @@
+//! `plyfollow`: the command-line tool of a plyfollow cell.
+//!
+//! ```text
+//! plyfollow estimate --model DIR FRAME.png…            one estimate per depth PNG
+//! plyfollow estimate --onnx FILE --input-shape 1,1,224,224 --raw INPUT.npy
+//! plyfollow bench estimator --model DIR                member and ensemble latency
+//! plyfollow perception --model DIR                     the perception node on Zenoh
+//! ```
+
+mod bench;
+mod estimate;
+mod model;
+mod perception;
+
+use clap::{Parser, Subcommand};
+
+/// plyfollow: a UR arm that carries a soft ply together with a person.
+#[derive(Debug, Parser)]
+#[command(name = "plyfollow", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Estimates the deformation from depth PNGs (or raw model inputs) with a model.
+    Estimate(estimate::Args),
+    /// Benchmarks.
+    #[command(subcommand)]
+    Bench(bench::Bench),
+    /// Runs the perception node: camera/depth in, perception/estimate and perception/status out.
+    Perception(perception::Args),
+}
+
+fn main() -> std::process::ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Estimate(args) => estimate::run(args),
+        Command::Bench(b) => bench::run(b),
+        Command::Perception(args) => perception::run(args),
+    };
+    match result {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

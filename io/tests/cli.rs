@@ -1,0 +1,324 @@
+//! The `plyfollow` binary end to end: depth PNGs (hand-made and from the simulator) and raw .npy
+//! inputs through `plyfollow estimate` with the fixture models give the expected numbers, every
+//! bad input is a clear error naming the file, and `plyfollow bench estimator` reports.
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+use common::{close, ensemble, expected, fixtures, raw, scratch, write_png16};
+use plyfollow_core::{DynamicMask, Preprocessor};
+use plyfollow_io::depth_png;
+use plyfollow_io::estimator::Estimator;
+use serde_json::Value;
+
+fn plyfollow(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_plyfollow"))
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap()
+}
+
+fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn five(v: &Value) -> [f64; 5] {
+    ["x", "y", "z", "ry", "rz"].map(|k| v[k].as_f64().unwrap())
+}
+
+fn json_lines(o: &Output) -> Vec<Value> {
+    stdout(o).lines().map(|l| serde_json::from_str(l).unwrap()).collect()
+}
+
+/// `plyfollow estimate` with a bare ONNX file of input 1,1,224,224 and `args`.
+fn estimate_bare(onnx: &Path, args: &[&str]) -> Output {
+    let mut all = vec!["estimate", "--onnx", p(onnx), "--input-shape", "1,1,224,224"];
+    all.extend(args);
+    plyfollow(&all)
+}
+
+/// Asserts that the command failed with exit code 1 (some input gave no estimate); its stderr.
+fn failed(o: &Output) -> String {
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(o));
+    stderr(o)
+}
+
+/// Asserts that `err` has the line part `FILE: what`.
+fn names(err: &str, file: &Path, what: &str) {
+    let want = format!("{}: {what}", file.display());
+    assert!(err.contains(&want), "{want:?} not in:\n{err}");
+}
+
+fn p(path: &Path) -> &str {
+    path.to_str().unwrap()
+}
+
+/// A `.npy` (format 1.0) of float32 (or `descr`) values, written by hand as NumPy does.
+fn write_npy(path: &Path, descr: &str, shape: &[usize], bytes: &[u8]) {
+    let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
+    let shape = if dims.len() == 1 {
+        format!("({},)", dims[0])
+    } else {
+        format!("({})", dims.join(", "))
+    };
+    let mut header = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape}, }}");
+    while (10 + header.len() + 1) % 64 != 0 {
+        header.push(' ');
+    }
+    header.push('\n');
+    let mut out = b"\x93NUMPY\x01\x00".to_vec();
+    out.extend((header.len() as u16).to_le_bytes());
+    out.extend(header.as_bytes());
+    out.extend(bytes);
+    std::fs::write(path, out).unwrap();
+}
+
+fn f32_bytes(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+#[test]
+fn a_hand_made_depth_png_gives_the_exact_numbers() {
+    let dir = scratch("cli-hand-png");
+    let flat = dir.join("flat-1000mm.png");
+    write_png16(&flat, 448, 448, &vec![1000u16; 448 * 448]);
+    // The top 40 rows missing: output rows 0..20 of 224 are invalid, the mean is 204/224 m.
+    let mut holes = vec![1000u16; 448 * 448];
+    holes[..40 * 448].fill(0);
+    let holed = dir.join("holed.png");
+    write_png16(&holed, 448, 448, &holes);
+    let model = fixtures().join("single");
+    let o = plyfollow(&["estimate", "--model", p(&model), "--json", p(&flat), p(&holed)]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let lines = json_lines(&o);
+    assert_eq!(lines.len(), 2);
+    assert_eq!(lines[0]["input"], p(&flat));
+    assert_eq!(lines[0]["de_normalised"], true);
+    assert!(close(five(&lines[0]["value"]), expected(0, 1.0), 1e-6), "{}", lines[0]);
+    assert_eq!(lines[0]["valid_fraction"], 1.0);
+    assert!(close(five(&lines[1]["value"]), expected(0, 204.0 / 224.0), 1e-6), "{}", lines[1]);
+    assert!((lines[1]["valid_fraction"].as_f64().unwrap() - 204.0 / 224.0).abs() < 1e-12);
+
+    // The ensemble: mean and spread.
+    let o = plyfollow(&["estimate", "--model", p(&fixtures().join("ensemble")), "--json", p(&flat)]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let line = &json_lines(&o)[0];
+    let (mu, sd) = ensemble(1.0);
+    assert!(close(five(&line["value"]), mu, 1e-6));
+    assert!(close(five(&line["spread"]), sd, 1e-6));
+    assert_eq!(line["members"].as_array().unwrap().len(), 3);
+
+    // Human-readable: millimetres and degrees.
+    let o = plyfollow(&["estimate", "--model", p(&model), p(&flat)]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let want = expected(0, 1.0);
+    let text = stdout(&o);
+    assert!(text.contains(&format!("x {:+.1} mm", want[0] * 1e3)), "{text}");
+    assert!(text.contains(&format!("y {:+.1} mm", want[1] * 1e3)), "{text}");
+    assert!(text.contains(&format!("ry {:+.2}°", want[3].to_degrees())), "{text}");
+    assert!(text.contains("valid 100 %"), "{text}");
+}
+
+#[test]
+fn a_simulator_frame_gives_the_numbers_its_preprocessing_predicts() {
+    // io/tests/fixtures/sim-frame-g5.png: a WFOV 512×512 frame rendered by `plyfollow-sim
+    // dataset` (see fixtures/README.md), the prepreg ply in grasp g5.
+    let frame = fixtures().join("sim-frame-g5.png");
+    let model = fixtures().join("ensemble");
+    let img = depth_png::read(&frame).unwrap();
+    assert_eq!((img.width, img.height), (512, 512));
+    let card = Estimator::load_dir(&model).unwrap().card().unwrap().clone();
+    let pre = Preprocessor::new(card.preprocess, 512, 512).unwrap();
+    let (mut scratch, mut out) = (vec![0; pre.scratch_len()], vec![0.0; pre.output_len()]);
+    let stats = pre.run(&img.data, 512, 512, &DynamicMask::None, &mut scratch, &mut out).unwrap();
+    let mean = out.iter().map(|&v| f64::from(v)).sum::<f64>() / out.len() as f64;
+    // A real scene: the ply fills much of the view, between 0.25 and 2 m.
+    assert!(stats.valid_output as usize > out.len() / 5, "{stats:?}");
+    assert!((0.1..1.5).contains(&mean), "{mean}");
+    let o = plyfollow(&["estimate", "--model", p(&model), "--json", p(&frame)]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let line = &json_lines(&o)[0];
+    let (mu, sd) = ensemble(mean);
+    // tract sums 50 176 f32 values: allow its rounding.
+    assert!(close(five(&line["value"]), mu, 1e-5), "{line} vs {mu:?}");
+    assert!(close(five(&line["spread"]), sd, 1e-5), "{line} vs {sd:?}");
+    let valid = f64::from(stats.valid_output) / out.len() as f64;
+    assert!((line["valid_fraction"].as_f64().unwrap() - valid).abs() < 1e-12);
+}
+
+#[test]
+fn a_bare_model_takes_raw_npy_inputs_and_passes_its_outputs_through() {
+    let dir = scratch("cli-npy");
+    let x: Vec<f32> = (0..224 * 224).map(|i| if i % 2 == 0 { 1.0 } else { 0.5 }).collect();
+    let a = dir.join("a.npy");
+    write_npy(&a, "<f4", &[1, 1, 224, 224], &f32_bytes(&x));
+    let b = dir.join("b.npy");
+    write_npy(&b, "<f4", &[224, 224], &f32_bytes(&vec![0.25; 224 * 224]));
+    let bare = fixtures().join("bare.onnx");
+    let o = estimate_bare(&bare, &["--json", "--raw", p(&a), "--raw", p(&b)]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let lines = json_lines(&o);
+    assert_eq!(lines[0]["de_normalised"], false);
+    assert!(close(five(&lines[0]["value"]), raw(0, 0.75), 1e-6), "{}", lines[0]);
+    assert!(close(five(&lines[1]["value"]), raw(0, 0.25), 1e-6), "{}", lines[1]);
+    assert!(lines[0]["valid_fraction"].is_null());
+    let o = estimate_bare(&bare, &["--raw", p(&a)]);
+    assert!(stdout(&o).contains("raw outputs (bare model, not de-normalised)"), "{}", stdout(&o));
+}
+
+#[test]
+fn every_bad_input_is_an_error_naming_the_file_and_good_inputs_still_give_estimates() {
+    let dir = scratch("cli-errors");
+    let model = fixtures().join("single");
+    let good = dir.join("good.png");
+    write_png16(&good, 448, 448, &vec![500u16; 448 * 448]);
+    let eight = dir.join("eight-bit.png");
+    {
+        let file = std::io::BufWriter::new(std::fs::File::create(&eight).unwrap());
+        let mut enc = png::Encoder::new(file, 4, 4);
+        enc.set_color(png::ColorType::Grayscale);
+        enc.set_depth(png::BitDepth::Eight);
+        enc.write_header().unwrap().write_image_data(&[7u8; 16]).unwrap();
+    }
+    let text = dir.join("text.png");
+    std::fs::write(&text, "not a png").unwrap();
+    let missing = dir.join("missing.png");
+    let o = plyfollow(&[
+        "estimate",
+        "--model",
+        p(&model),
+        "--json",
+        p(&eight),
+        p(&good),
+        p(&text),
+        p(&missing),
+    ]);
+    let err = failed(&o);
+    names(&err, &eight, "expected a 16-bit grayscale PNG (16UC1), found Grayscale with Eight");
+    names(&err, &text, "PNG decoding failed");
+    names(&err, &missing, "No such file");
+    assert!(err.contains("3 of 4 inputs gave no estimate"), "{err}");
+    // The good frame between the bad ones is not lost.
+    let lines = json_lines(&o);
+    assert_eq!(lines.len(), 1);
+    assert!(close(five(&lines[0]["value"]), expected(0, 0.5), 1e-6));
+
+    // A frame the card's crop does not fit.
+    let crop_dir = dir.join("cropped-model");
+    std::fs::create_dir_all(&crop_dir).unwrap();
+    std::fs::copy(model.join("model.onnx"), crop_dir.join("model.onnx")).unwrap();
+    let card = std::fs::read_to_string(model.join("model.toml")).unwrap();
+    std::fs::write(
+        crop_dir.join("model.toml"),
+        card.replace(
+            "[preprocess]\n",
+            "[preprocess]\ncrop = { u0 = 0, v0 = 0, width = 448, height = 448 }\n",
+        ),
+    )
+    .unwrap();
+    let small = dir.join("small.png");
+    write_png16(&small, 320, 288, &vec![800u16; 320 * 288]);
+    let o = plyfollow(&["estimate", "--model", p(&crop_dir), p(&small)]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains("does not fit this 320×288 frame: preprocessing parameter crop: reaches outside the image"),
+        "{}",
+        stderr(&o)
+    );
+
+    // A bare model has no preprocessing parameters for PNGs.
+    let bare = fixtures().join("bare.onnx");
+    let o = estimate_bare(&bare, &[p(&good)]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("a bare ONNX model has no card"), "{}", stderr(&o));
+
+    // Raw inputs: wrong shape, wrong dtype, a NaN.
+    let shape = dir.join("shape.npy");
+    write_npy(&shape, "<f4", &[2, 2], &f32_bytes(&[1.0; 4]));
+    let dtype = dir.join("dtype.npy");
+    write_npy(&dtype, "<f8", &[224, 224], &vec![0u8; 8 * 224 * 224]);
+    let nan = dir.join("nan.npy");
+    let mut x = vec![1.0f32; 224 * 224];
+    x[3] = f32::NAN;
+    write_npy(&nan, "<f4", &[224, 224], &f32_bytes(&x));
+    let o = estimate_bare(&bare, &["--raw", p(&shape), "--raw", p(&dtype), "--raw", p(&nan)]);
+    let err = failed(&o);
+    names(&err, &shape, "array shape [2, 2], the model takes [1, 1, 224, 224]");
+    names(&err, &dtype, "dtype '<f8', the model takes float32");
+    names(&err, &nan, "element 3 is NaN");
+
+    // Broken models name the file.
+    let truncated = fixtures().join("broken/truncated.onnx");
+    let o = estimate_bare(&truncated, &["--raw", p(&shape)]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains(&format!("{}: not a usable ONNX model", truncated.display())),
+        "{}",
+        stderr(&o)
+    );
+    let o = plyfollow(&["estimate", "--model", p(&dir), p(&good)]);
+    assert!(
+        stderr(&o).contains(&format!("{}", dir.join("model.toml").display())),
+        "{}",
+        stderr(&o)
+    );
+
+    // Bad flags are refused by the parser with the reason.
+    let o = plyfollow(&["estimate", "--onnx", p(&bare), "--input-shape", "1,3,224,224", "--raw", p(&shape)]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("the input shape must be 1,1,HEIGHT,WIDTH"), "{}", stderr(&o));
+    let o = plyfollow(&["estimate", "--model", p(&model)]);
+    assert!(stderr(&o).contains("nothing to estimate"), "{}", stderr(&o));
+}
+
+#[test]
+fn bench_estimator_reports_every_member_and_the_ensemble() {
+    let o = plyfollow(&[
+        "bench",
+        "estimator",
+        "--model",
+        p(&fixtures().join("ensemble")),
+        "--runs",
+        "3",
+        "--warmup",
+        "1",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let r: Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert_eq!(r["members"], 3);
+    let rows = r["rows"].as_array().unwrap();
+    let cases: Vec<&str> = rows.iter().map(|r| r["case"].as_str().unwrap()).collect();
+    // The last case only where there are fewer cores than members.
+    assert!(cases.len() == 5 || (cases.len() == 6 && r["cores"] == 2), "{cases:?}");
+    assert_eq!(
+        cases,
+        [
+            "member-0.onnx alone",
+            "member-1.onnx alone",
+            "member-2.onnx alone",
+            "ensemble of 3, serial",
+            "ensemble of 3, parallel (all at once)",
+            "ensemble of 3, parallel (2 at once)"
+        ][..cases.len()]
+    );
+    for row in rows {
+        let (min, med, p99) = (
+            row["min_ms"].as_f64().unwrap(),
+            row["median_ms"].as_f64().unwrap(),
+            row["p99_ms"].as_f64().unwrap(),
+        );
+        assert!(min > 0.0 && min <= med && med <= p99, "{row}");
+    }
+    let o = plyfollow(&["bench", "estimator", "--model", p(&fixtures().join("single")), "--runs", "2"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("| model.onnx alone |"), "{}", stdout(&o));
+}
