@@ -436,6 +436,227 @@ vertices = [[0.0, 0.0], [511.0, 0.0], [511.0, 511.0], [0.0, 511.0]]
     assert!(bad.to_string().contains("circle"), "{bad}");
 }
 
+/// The shapes of a static mask as a user writes them in TOML, the same in JSON (serde_json's
+/// compact output: the tag first, then the variant's fields in order), and the values they mean.
+fn written_shapes() -> [(&'static str, &'static str, MaskShape); 3] {
+    [
+        (
+            "shape = \"rect\"\nmode = \"remove\"\nu0 = 1\nv0 = 2\nu1 = 30\nv1 = 40\n",
+            r#"{"shape":"rect","mode":"remove","u0":1,"v0":2,"u1":30,"v1":40}"#,
+            MaskShape::Rect {
+                mode: MaskMode::Remove,
+                u0: 1,
+                v0: 2,
+                u1: 30,
+                v1: 40,
+            },
+        ),
+        (
+            "shape = \"polygon\"\nmode = \"keep\"\nvertices = [[0.0, 0.0], [10.0, 0.0], [5.0, 8.0]]\n",
+            r#"{"shape":"polygon","mode":"keep","vertices":[[0.0,0.0],[10.0,0.0],[5.0,8.0]]}"#,
+            poly(MaskMode::Keep, &[[0.0, 0.0], [10.0, 0.0], [5.0, 8.0]]),
+        ),
+        (
+            "shape = \"half_plane\"\na = 0.1\nb = 1.0\nc = -20.0\n",
+            r#"{"shape":"half_plane","a":0.1,"b":1.0,"c":-20.0}"#,
+            MaskShape::HalfPlane { a: 0.1, b: 1.0, c: -20.0 },
+        ),
+    ]
+}
+
+/// The dynamic masks as the mask hints carry them in JSON (serde_json's compact output), and the
+/// values they mean.
+fn json_dynamic_masks() -> [(&'static str, DynamicMask); 3] {
+    [
+        (
+            r#"{"kind":"hands_line","a":[100.0,80.0],"b":[400.0,85.0]}"#,
+            DynamicMask::HandsLine {
+                a: [100.0, 80.0],
+                b: [400.0, 85.0],
+            },
+        ),
+        (
+            r#"{"kind":"tag_box","corners":[[40.0,30.0],[470.0,300.0]]}"#,
+            DynamicMask::TagBox {
+                corners: HVec::from_slice(&[[40.0, 30.0], [470.0, 300.0]]).unwrap(),
+            },
+        ),
+        (r#"{"kind":"none"}"#, DynamicMask::None),
+    ]
+}
+
+#[test]
+fn every_mask_shape_round_trips_through_toml_and_json() {
+    for (text, json, shape) in written_shapes() {
+        // Inside the parameters, as an array of tables.
+        let p: PreprocessParams = toml::from_str(&format!("[[static_mask]]\n{text}")).unwrap();
+        assert_eq!(p.static_mask.shapes.as_slice(), core::slice::from_ref(&shape), "{text}");
+        let written = toml::to_string(&p).unwrap();
+        assert!(written.ends_with(&format!("[[static_mask]]\n{text}")), "{written}");
+        assert_eq!(toml::from_str::<PreprocessParams>(&written).unwrap(), p);
+        // Alone, the shape is the same table.
+        assert_eq!(toml::from_str::<MaskShape>(text).unwrap(), shape);
+        assert_eq!(toml::to_string(&shape).unwrap(), text);
+        // JSON.
+        assert_eq!(serde_json::from_str::<MaskShape>(json).unwrap(), shape, "{json}");
+        assert_eq!(serde_json::to_string(&shape).unwrap(), json);
+    }
+    // An inline array of tables reads the same.
+    let inline: PreprocessParams = toml::from_str(r#"static_mask = [{ shape = "half_plane", a = 0.1, b = 1.0, c = -20.0 }]"#).unwrap();
+    assert_eq!(inline.static_mask.shapes[0], MaskShape::HalfPlane { a: 0.1, b: 1.0, c: -20.0 });
+    // Integers are accepted where a float is expected, as before.
+    let int: MaskShape = toml::from_str("shape = \"half_plane\"\na = 1\nb = 0\nc = -20\n").unwrap();
+    assert_eq!(int, MaskShape::HalfPlane { a: 1.0, b: 0.0, c: -20.0 });
+}
+
+#[test]
+fn every_dynamic_mask_round_trips_through_json_and_toml() {
+    for (json, mask) in json_dynamic_masks() {
+        assert_eq!(serde_json::from_str::<DynamicMask>(json).unwrap(), mask, "{json}");
+        assert_eq!(serde_json::to_string(&mask).unwrap(), json);
+        // With spaces and the fields in another order (the tag last).
+        let value: serde_json::Value = serde_json::from_str(json).unwrap();
+        let serde_json::Value::Object(fields) = value else {
+            panic!("{json}")
+        };
+        let reordered: Vec<String> = fields.iter().rev().map(|(k, v)| format!("{k:?}: {v}")).collect();
+        let reordered = format!("{{ {} }}", reordered.join(", "));
+        assert_eq!(serde_json::from_str::<DynamicMask>(&reordered).unwrap(), mask, "{reordered}");
+        // TOML holds the same table.
+        let text = toml::to_string(&mask).unwrap();
+        assert_eq!(toml::from_str::<DynamicMask>(&text).unwrap(), mask, "{text}");
+    }
+    // The documented examples, with spaces.
+    let hands: DynamicMask = serde_json::from_str(r#"{"kind": "hands_line", "a": [100.0, 80.0], "b": [400.0, 85.0]}"#).unwrap();
+    assert_eq!(hands, json_dynamic_masks()[0].1);
+    let tags: DynamicMask = serde_json::from_str(r#"{"kind": "tag_box", "corners": [[40.0, 30.0], [470.0, 300.0]]}"#).unwrap();
+    assert_eq!(tags, json_dynamic_masks()[1].1);
+    assert_eq!(
+        serde_json::from_str::<DynamicMask>(r#"{"kind": "none"}"#).unwrap(),
+        DynamicMask::None
+    );
+}
+
+/// The message of a failed read, asserting that it names every one of `words`.
+#[track_caller]
+fn error_names<T: std::fmt::Debug>(result: Result<T, impl std::fmt::Display>, words: &[&str]) {
+    let e = result.unwrap_err().to_string();
+    for w in words {
+        assert!(e.contains(w), "{w:?} not in {e:?}");
+    }
+}
+
+#[test]
+fn a_missing_field_is_named_with_the_kind() {
+    error_names(
+        toml::from_str::<PreprocessParams>("[[static_mask]]\nshape = \"rect\"\nmode = \"remove\"\nu0 = 1\nv0 = 2\nu1 = 3\n"),
+        &["missing field `v1`", "rect"],
+    );
+    error_names(
+        toml::from_str::<MaskShape>("shape = \"polygon\"\nvertices = [[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]\n"),
+        &["missing field `mode`", "polygon"],
+    );
+    error_names(
+        toml::from_str::<MaskShape>("shape = \"half_plane\"\na = 0.1\nb = 1.0\n"),
+        &["missing field `c`", "half_plane"],
+    );
+    error_names(
+        serde_json::from_str::<DynamicMask>(r#"{"kind": "hands_line", "a": [100.0, 80.0]}"#),
+        &["missing field `b`", "hands_line"],
+    );
+    error_names(
+        serde_json::from_str::<DynamicMask>(r#"{"kind": "tag_box"}"#),
+        &["missing field `corners`", "tag_box"],
+    );
+    // The tag itself.
+    error_names(toml::from_str::<MaskShape>("mode = \"keep\"\n"), &["missing field `shape`"]);
+    error_names(
+        serde_json::from_str::<DynamicMask>(r#"{"a": [1.0, 2.0]}"#),
+        &["missing field `kind`"],
+    );
+    // A null is not a value.
+    error_names(
+        serde_json::from_str::<DynamicMask>(r#"{"kind": "hands_line", "a": [1.0, 2.0], "b": null}"#),
+        &["`b`"],
+    );
+}
+
+#[test]
+fn a_field_of_another_kind_is_rejected() {
+    error_names(
+        toml::from_str::<PreprocessParams>("[[static_mask]]\nshape = \"half_plane\"\na = 0.1\nb = 1.0\nc = -20.0\nvertices = []\n"),
+        &["`vertices`", "half_plane"],
+    );
+    error_names(
+        toml::from_str::<MaskShape>("shape = \"half_plane\"\nmode = \"keep\"\na = 0.1\nb = 1.0\nc = -20.0\n"),
+        &["`mode`", "half_plane"],
+    );
+    error_names(
+        toml::from_str::<MaskShape>("shape = \"rect\"\nmode = \"keep\"\nu0 = 1\nv0 = 2\nu1 = 3\nv1 = 4\na = 1.0\n"),
+        &["`a`", "rect"],
+    );
+    error_names(
+        toml::from_str::<MaskShape>("shape = \"polygon\"\nmode = \"keep\"\nvertices = []\nu0 = 1\n"),
+        &["`u0`", "polygon"],
+    );
+    error_names(
+        serde_json::from_str::<DynamicMask>(r#"{"kind": "hands_line", "a": [1.0, 2.0], "b": [3.0, 4.0], "corners": [[1.0, 2.0]]}"#),
+        &["`corners`", "hands_line"],
+    );
+    error_names(
+        serde_json::from_str::<DynamicMask>(r#"{"kind": "tag_box", "corners": [[1.0, 2.0]], "a": [1.0, 2.0]}"#),
+        &["`a`", "tag_box"],
+    );
+    error_names(
+        serde_json::from_str::<DynamicMask>(r#"{"kind": "none", "a": [1.0, 2.0]}"#),
+        &["`a`", "none"],
+    );
+}
+
+#[test]
+fn unknown_fields_and_kinds_are_rejected() {
+    // A field no kind has.
+    error_names(
+        toml::from_str::<PreprocessParams>("[[static_mask]]\nshape = \"half_plane\"\na = 0.1\nb = 1.0\nc = -20.0\nzzz = 1\n"),
+        &["unknown field `zzz`"],
+    );
+    error_names(
+        serde_json::from_str::<DynamicMask>(r#"{"kind": "hands_line", "a": [1.0, 2.0], "b": [3.0, 4.0], "zzz": 1}"#),
+        &["unknown field `zzz`"],
+    );
+    error_names(
+        serde_json::from_str::<DynamicMask>(r#"{"kind": "none", "zzz": 1}"#),
+        &["unknown field `zzz`"],
+    );
+    // A kind that does not exist.
+    error_names(
+        toml::from_str::<PreprocessParams>("[[static_mask]]\nshape = \"circle\"\n"),
+        &["unknown variant `circle`"],
+    );
+    error_names(
+        serde_json::from_str::<DynamicMask>(r#"{"kind": "blob"}"#),
+        &["unknown variant `blob`"],
+    );
+    error_names(
+        serde_json::from_str::<DynamicMask>(r#"{"kind": "HandsLine", "a": [1.0, 2.0], "b": [3.0, 4.0]}"#),
+        &["unknown variant `HandsLine`"],
+    );
+    // The tag given twice, or not as a name.
+    error_names(
+        serde_json::from_str::<DynamicMask>(r#"{"kind": "none", "kind": "none"}"#),
+        &["duplicate field `kind`"],
+    );
+    assert!(serde_json::from_str::<DynamicMask>(r#"{"kind": 3}"#).is_err());
+    assert!(serde_json::from_str::<DynamicMask>(r#""none""#).is_err());
+    // Other values than the variant's.
+    error_names(
+        toml::from_str::<MaskShape>("shape = \"rect\"\nmode = \"sideways\"\nu0 = 1\nv0 = 2\nu1 = 3\nv1 = 4\n"),
+        &["unknown variant `sideways`"],
+    );
+    let too_many = format!(r#"{{"kind": "tag_box", "corners": [{}]}}"#, vec!["[1.0, 2.0]"; 17].join(", "));
+    assert!(serde_json::from_str::<DynamicMask>(&too_many).is_err());
+}
+
 /// The masked area averaging written out per output pixel (the formula of the module's docs, in
 /// its summation order: `Σ_j wy_j · Σ_k wx_k · d_jk`, each sum from 0.0 in tap order), on an image
 /// that needs no masking.

@@ -105,7 +105,7 @@ fn main() {
         .with_writer(std::io::stderr)
         .init();
     if let Err(e) = run(Cli::parse()) {
-        eprintln!("plyfollow-sim: error: {e:#}");
+        eprintln!("plyfollow-sim: error: {}", plyfollow_io::error_report(e.as_ref()));
         std::process::exit(1);
     }
 }

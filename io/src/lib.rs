@@ -19,3 +19,45 @@ pub use msg::depth::{DEPTH_FRAME_ENCODING, DepthFrame, DepthPixels, FrameError};
 pub use msg::estimate::{Estimate, MaskHint, PerceptionCounters, PerceptionStatus, Stats};
 pub use msg::truth::SimTruth;
 pub use perception::{PerceptionError, PerceptionNode, PerceptionOptions};
+
+/// An error and its causes on one line, `outer: cause: …`, leaving out a cause whose text the
+/// line already holds (our error messages name their cause themselves, so `{:#}` would say it
+/// twice).
+pub fn error_report(e: &(dyn std::error::Error + 'static)) -> String {
+    let mut line = e.to_string();
+    let mut cause = e.source();
+    while let Some(c) = cause {
+        let text = c.to_string();
+        if !line.contains(&text) {
+            line.push_str(": ");
+            line.push_str(&text);
+        }
+        cause = c.source();
+    }
+    line
+}
+
+#[cfg(test)]
+mod tests {
+    use super::error_report;
+
+    #[derive(Debug, thiserror::Error)]
+    #[error("{path}: {source}")]
+    struct Named {
+        path: String,
+        source: std::io::Error,
+    }
+
+    #[derive(Debug, thiserror::Error)]
+    #[error("loading the model")]
+    struct Outer(#[source] Named);
+
+    #[test]
+    fn a_cause_already_in_the_message_is_said_once() {
+        let e = Outer(Named {
+            path: "/m/model.toml".into(),
+            source: std::io::Error::new(std::io::ErrorKind::NotFound, "no such file"),
+        });
+        assert_eq!(error_report(&e), "loading the model: /m/model.toml: no such file");
+    }
+}

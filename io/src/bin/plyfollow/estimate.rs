@@ -68,7 +68,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             Ok((e, valid, pre_us)) => print(&mut out, &est, path, &e, Some(valid), Some(pre_us), args.json)?,
             Err(e) => {
                 failures += 1;
-                eprintln!("error: {e:#}");
+                eprintln!("error: {}", plyfollow_io::error_report(e.as_ref()));
             }
         }
     }
@@ -79,7 +79,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             Ok(e) => print(&mut out, &est, path, &e, None, None, args.json)?,
             Err(e) => {
                 failures += 1;
-                eprintln!("error: {e:#}");
+                eprintln!("error: {}", plyfollow_io::error_report(e.as_ref()));
             }
         }
     }

@@ -16,7 +16,7 @@ use clap::{Parser, Subcommand};
 
 /// plyfollow: a UR arm that carries a soft ply together with a person.
 #[derive(Debug, Parser)]
-#[command(name = "plyfollow", version, about, long_about = None)]
+#[command(name = "plyfollow", version)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -49,7 +49,7 @@ fn main() -> std::process::ExitCode {
     match result {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", plyfollow_io::error_report(e.as_ref()));
             std::process::ExitCode::FAILURE
         }
     }
