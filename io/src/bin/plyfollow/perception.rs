@@ -15,7 +15,7 @@ use crate::model::ModelArgs;
 pub struct Args {
     #[command(flatten)]
     model: ModelArgs,
-    /// The cell name (key prefix plyfollow/<cell>).
+    /// The cell name (key prefix `plyfollow/<cell>`).
     #[arg(long, default_value = plyfollow_io::keys::DEFAULT_CELL)]
     cell: String,
     /// Apply the mask hints published on camera/mask (frames without a recent hint are skipped).
