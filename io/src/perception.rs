@@ -16,7 +16,7 @@ use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-use plyfollow_core::{DynamicMask, PreprocessParams, Preprocessor};
+use plyfollow_core::{DynamicMask, PreprocessError, PreprocessParams, Preprocessor};
 use thiserror::Error;
 use tracing::{info, warn};
 use zenoh::Wait;
@@ -26,6 +26,43 @@ use crate::estimator::Estimator;
 use crate::keys::Keys;
 use crate::msg::depth::{DepthFrame, DepthPixels};
 use crate::msg::estimate::{Estimate, MaskHint, PerceptionCounters, PerceptionStatus, Stats};
+
+/// A [`Preprocessor`] with the buffers it needs, for one frame size: depth frame in, model input
+/// out (shared by the node and `plyfollow estimate`).
+pub struct ModelInput {
+    /// Boxed: a `Preprocessor` holds its tap tables inline (about 74 KB), too much to move
+    /// around on a thread's stack in debug builds.
+    pre: Box<Preprocessor>,
+    size: (u32, u32),
+    scratch: Vec<u16>,
+    out: Vec<f32>,
+}
+
+impl ModelInput {
+    /// Checks `params` against frames of `width × height` and allocates the buffers.
+    pub fn new(params: PreprocessParams, width: u32, height: u32) -> Result<ModelInput, PreprocessError> {
+        let pre = Box::new(Preprocessor::new(params, width, height)?);
+        Ok(ModelInput {
+            size: (width, height),
+            scratch: vec![0; pre.scratch_len()],
+            out: vec![0.0; pre.output_len()],
+            pre,
+        })
+    }
+
+    /// The frame size this is built for.
+    pub fn frame_size(&self) -> (u32, u32) {
+        self.size
+    }
+
+    /// Preprocesses one frame (millimetres, row-major): the model input (metres) and the share of
+    /// its pixels that hold a valid depth.
+    pub fn run(&mut self, depth_mm: &[u16], mask: &DynamicMask) -> Result<(&[f32], f64), PreprocessError> {
+        let (w, h) = self.frame_size();
+        let stats = self.pre.run(depth_mm, w, h, mask, &mut self.scratch, &mut self.out)?;
+        Ok((&self.out, f64::from(stats.valid_output) / self.out.len() as f64))
+    }
+}
 
 /// Options of the perception node.
 #[derive(Debug, Clone, PartialEq)]
@@ -175,7 +212,7 @@ impl PerceptionNode {
             )));
         }
         let preprocessor = match options.frame_size {
-            Some((w, h)) => Some(Preprocessor::new(options.preprocess.clone(), w, h).map_err(|e| PerceptionError::Options(e.to_string()))?),
+            Some((w, h)) => Some(ModelInput::new(options.preprocess.clone(), w, h).map_err(|e| PerceptionError::Options(e.to_string()))?),
             None => None,
         };
         let declare_err = |what: &str| {
@@ -263,8 +300,6 @@ impl PerceptionNode {
             model,
             estimates,
             status,
-            scratch: vec![0; preprocessor.as_ref().map_or(0, Preprocessor::scratch_len)],
-            input: vec![0.0; preprocessor.as_ref().map_or(0, Preprocessor::output_len)],
             preprocessor,
             mm: Vec::new(),
             seq: 0,
@@ -327,10 +362,9 @@ struct Worker {
     model: String,
     estimates: zenoh::pubsub::Publisher<'static>,
     status: zenoh::pubsub::Publisher<'static>,
-    preprocessor: Option<Preprocessor>,
+    /// Built for the configured frame size, or on the first frame.
+    preprocessor: Option<ModelInput>,
     mm: Vec<u16>,
-    scratch: Vec<u16>,
-    input: Vec<f32>,
     seq: u64,
     window: Window,
     window_start: Instant,
@@ -406,10 +440,8 @@ impl Worker {
         }
         let started = Instant::now();
         if self.preprocessor.is_none() {
-            let p = Preprocessor::new(self.options.preprocess.clone(), size.0, size.1)
+            let p = ModelInput::new(self.options.preprocess.clone(), size.0, size.1)
                 .map_err(|e| Skip::Malformed(format!("frame {}: {e}", frame.seq)))?;
-            self.scratch = vec![0; p.scratch_len()];
-            self.input = vec![0.0; p.output_len()];
             self.preprocessor = Some(p);
         }
         let mask = if self.options.use_mask {
@@ -442,13 +474,12 @@ impl Worker {
                 &self.mm
             }
         };
-        let Some(pre) = self.preprocessor.as_ref() else {
+        let Some(pre) = self.preprocessor.as_mut() else {
             return Err(Skip::Failed("no preprocessor".into()));
         };
-        let stats = pre
-            .run(depth, size.0, size.1, &mask, &mut self.scratch, &mut self.input)
+        let (input, valid_fraction) = pre
+            .run(depth, &mask)
             .map_err(|e| Skip::Failed(format!("frame {}: {e}", frame.seq)))?;
-        let valid_fraction = f64::from(stats.valid_output) / self.input.len() as f64;
         if valid_fraction < self.options.min_valid_fraction {
             return Err(Skip::Failed(format!(
                 "frame {}: only {:.1} % of the model input is valid depth (at least {:.1} % needed)",
@@ -461,7 +492,7 @@ impl Worker {
         // A NaN or infinite output is an error for this frame (EstimatorError::NonFinite).
         let est = self
             .estimator
-            .estimate(&self.input)
+            .estimate(input)
             .map_err(|e| Skip::Failed(format!("frame {}: {e}", frame.seq)))?;
         let msg = Estimate {
             seq: self.seq,
@@ -489,28 +520,22 @@ impl Worker {
 
     fn publish_status(&mut self) {
         let elapsed = self.window_start.elapsed().as_secs_f64();
-        let w = std::mem::take(&mut self.window);
-        let (mut lat, mut inf, mut pre) = (w.latency_ms, w.inference_ms, w.preprocess_ms);
+        let w = &mut self.window;
         let status = PerceptionStatus {
             stamp_us: unix_us(),
             model: self.model.clone(),
             members: self.estimator.members(),
-            rate_hz: if elapsed > 0.0 { lat.len() as f64 / elapsed } else { 0.0 },
-            latency_ms: Stats::of(&mut lat),
-            inference_ms: Stats::of(&mut inf),
-            preprocess_ms: Stats::of(&mut pre),
+            rate_hz: if elapsed > 0.0 { w.latency_ms.len() as f64 / elapsed } else { 0.0 },
+            latency_ms: Stats::of(&mut w.latency_ms),
+            inference_ms: Stats::of(&mut w.inference_ms),
+            preprocess_ms: Stats::of(&mut w.preprocess_ms),
             counters: *lock(&self.shared.counters),
             last_error: lock(&self.shared.last_error).clone(),
         };
-        // Reuse the (now empty) buffers.
-        self.window = Window {
-            latency_ms: lat,
-            inference_ms: inf,
-            preprocess_ms: pre,
-        };
-        self.window.latency_ms.clear();
-        self.window.inference_ms.clear();
-        self.window.preprocess_ms.clear();
+        // Keep the buffers' capacity for the next window.
+        w.latency_ms.clear();
+        w.inference_ms.clear();
+        w.preprocess_ms.clear();
         self.window_start = Instant::now();
         match serde_json::to_vec(&status) {
             Ok(json) => {

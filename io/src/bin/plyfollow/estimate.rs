@@ -7,9 +7,10 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use anyhow::{Context, bail};
-use plyfollow_core::{Deformation, DynamicMask, PerAxis, Preprocessor};
+use plyfollow_core::{Deformation, DynamicMask, PerAxis};
 use plyfollow_io::depth_png;
 use plyfollow_io::estimator::{EnsembleEstimate, Estimator};
+use plyfollow_io::perception::ModelInput;
 use serde::Serialize;
 
 use crate::model::ModelArgs;
@@ -46,20 +47,12 @@ struct Line<'a> {
     inference_us: u64,
 }
 
-/// Preprocessing for one frame size (rebuilt when the size changes).
-struct Prep {
-    size: (u32, u32),
-    pre: Preprocessor,
-    scratch: Vec<u16>,
-    out: Vec<f32>,
-}
-
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     if args.frames.is_empty() && args.raw.is_empty() {
         bail!("nothing to estimate: give depth PNGs, or --raw INPUT.npy");
     }
     let mut est = args.model.load()?;
-    let mut prep: Option<Prep> = None;
+    let mut prep: Option<ModelInput> = None;
     let mut failures = 0usize;
     let stdout = std::io::stdout();
     let mut out = stdout.lock();
@@ -90,7 +83,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-fn estimate_png(est: &mut Estimator, prep: &mut Option<Prep>, path: &Path) -> anyhow::Result<(EnsembleEstimate, f64, u64)> {
+fn estimate_png(est: &mut Estimator, prep: &mut Option<ModelInput>, path: &Path) -> anyhow::Result<(EnsembleEstimate, f64, u64)> {
     let Some(card) = est.card() else {
         bail!(
             "{}: a bare ONNX model has no card with preprocessing parameters: give its input as --raw INPUT.npy, or use a model folder",
@@ -100,8 +93,8 @@ fn estimate_png(est: &mut Estimator, prep: &mut Option<Prep>, path: &Path) -> an
     let img = depth_png::read(path)?;
     let started = Instant::now();
     let size = (img.width, img.height);
-    if prep.as_ref().is_none_or(|p| p.size != size) {
-        let pre = Preprocessor::new(card.preprocess.clone(), img.width, img.height).map_err(|e| {
+    if prep.as_ref().is_none_or(|p| p.frame_size() != size) {
+        let p = ModelInput::new(card.preprocess.clone(), img.width, img.height).map_err(|e| {
             anyhow::anyhow!(
                 "{}: the model card's preprocessing does not fit this {}×{} frame: {e}",
                 path.display(),
@@ -109,22 +102,15 @@ fn estimate_png(est: &mut Estimator, prep: &mut Option<Prep>, path: &Path) -> an
                 size.1
             )
         })?;
-        *prep = Some(Prep {
-            size,
-            scratch: vec![0; pre.scratch_len()],
-            out: vec![0.0; pre.output_len()],
-            pre,
-        });
+        *prep = Some(p);
     }
     let Some(p) = prep.as_mut() else {
         bail!("internal: no preprocessor")
     };
-    let stats = p
-        .pre
-        .run(&img.data, size.0, size.1, &DynamicMask::None, &mut p.scratch, &mut p.out)
+    let (input, valid) = p
+        .run(&img.data, &DynamicMask::None)
         .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     let pre_us = started.elapsed().as_micros() as u64;
-    let valid = f64::from(stats.valid_output) / p.out.len() as f64;
     if valid < 0.2 {
         tracing::warn!(
             "{}: only {:.1} % of the model input is valid depth: check the depth window and the masks",
@@ -132,7 +118,7 @@ fn estimate_png(est: &mut Estimator, prep: &mut Option<Prep>, path: &Path) -> an
             100.0 * valid
         );
     }
-    let e = est.estimate(&p.out).with_context(|| format!("{}: no estimate", path.display()))?;
+    let e = est.estimate(input).with_context(|| format!("{}: no estimate", path.display()))?;
     Ok((e, valid, pre_us))
 }
 
