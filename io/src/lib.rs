@@ -5,11 +5,15 @@
 //! Everything that crosses a process boundary is defined here once, so the simulator, the nodes
 //! and outside tools agree on it (DESIGN.md §4).
 
+pub mod clock;
+pub mod config;
+pub mod control;
 pub mod depth_png;
 pub mod estimator;
 pub mod keys;
 pub mod msg;
 pub mod perception;
+pub mod ur;
 pub mod zenoh_args;
 
 pub use zenoh_args::{ZenohArgs, ZenohError, ZenohMode};
@@ -17,7 +21,10 @@ pub use zenoh_args::{ZenohArgs, ZenohError, ZenohMode};
 pub use keys::{KeyError, Keys};
 pub use msg::depth::{DEPTH_FRAME_ENCODING, DepthFrame, DepthPixels, FrameError};
 pub use msg::estimate::{Estimate, MaskHint, PerceptionCounters, PerceptionStatus, Stats};
+pub use msg::control::{CommandMode, ControlCounters, ControlStatus, LoopStats, OperatorCommand, TwistCommand};
+pub use msg::robot::{LinkState, RobotState};
 pub use msg::truth::SimTruth;
+pub use clock::Clock;
 pub use perception::{PerceptionError, PerceptionNode, PerceptionOptions};
 
 /// An error and its causes on one line, `outer: cause: …`, leaving out a cause whose text the

@@ -1,5 +1,7 @@
 //! Message codecs (DESIGN.md §4).
 
+pub mod control;
 pub mod depth;
 pub mod estimate;
+pub mod robot;
 pub mod truth;

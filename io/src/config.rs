@@ -1,0 +1,1 @@
+//! `plyfollow.toml` / `sim.toml`: the configuration of a cell (in progress).

@@ -1,0 +1,1 @@
+//! The fixed-rate control node (in progress).
