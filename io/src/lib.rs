@@ -1,6 +1,7 @@
 //! plyfollow's edges: Zenoh key expressions and message codecs, the Zenoh command-line
-//! conventions, depth PNGs, the tract estimator and the perception node (the control node, the
-//! UR bridge and the rest of the `plyfollow` CLI come in later issues).
+//! conventions, depth PNGs, the tract estimator, the perception node and the UR bridge ([`ur`]:
+//! the Modbus register codec and the [`UrBridge`] node; the control node and the rest of the
+//! `plyfollow` CLI come in later issues).
 //!
 //! Everything that crosses a process boundary is defined here once, so the simulator, the nodes
 //! and outside tools agree on it (DESIGN.md §4).
@@ -18,14 +19,15 @@ pub mod zenoh_args;
 
 pub use zenoh_args::{ZenohArgs, ZenohError, ZenohMode};
 
+pub use clock::Clock;
 pub use keys::{KeyError, Keys};
+pub use msg::control::{CommandMode, ControlCounters, ControlStatus, LoopStats, OperatorCommand, TwistCommand};
 pub use msg::depth::{DEPTH_FRAME_ENCODING, DepthFrame, DepthPixels, FrameError};
 pub use msg::estimate::{Estimate, MaskHint, PerceptionCounters, PerceptionStatus, Stats};
-pub use msg::control::{CommandMode, ControlCounters, ControlStatus, LoopStats, OperatorCommand, TwistCommand};
 pub use msg::robot::{LinkState, RobotState};
 pub use msg::truth::SimTruth;
-pub use clock::Clock;
 pub use perception::{PerceptionError, PerceptionNode, PerceptionOptions};
+pub use ur::{BridgeCounters, BridgeError, BridgeReport, UrBridge, UrBridgeOptions};
 
 /// An error and its causes on one line, `outer: cause: …`, leaving out a cause whose text the
 /// line already holds (our error messages name their cause themselves, so `{:#}` would say it

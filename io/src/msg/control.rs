@@ -169,10 +169,9 @@ mod tests {
     fn operator_commands_read_from_the_documented_json() {
         let c: OperatorCommand = serde_json::from_str(r#"{"command": "enable"}"#).unwrap();
         assert_eq!(c, OperatorCommand::Enable);
-        let c: OperatorCommand = serde_json::from_str(
-            r#"{"command": "set_reference", "reference": {"x": 0.0, "y": 0.62, "z": 0.0, "ry": 0.0, "rz": 0.0}}"#,
-        )
-        .unwrap();
+        let c: OperatorCommand =
+            serde_json::from_str(r#"{"command": "set_reference", "reference": {"x": 0.0, "y": 0.62, "z": 0.0, "ry": 0.0, "rz": 0.0}}"#)
+                .unwrap();
         assert_eq!(
             c,
             OperatorCommand::SetReference {

@@ -1,1 +1,0 @@
-//! The UR bridge (in progress).
