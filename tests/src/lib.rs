@@ -1,2 +1,143 @@
 //! Helpers shared by plyfollow's end-to-end tests (`tests/tests/*.rs`): free loopback ports,
-//! Zenoh sessions of their own, waiting for conditions with a deadline.
+//! Zenoh sessions of their own, waiting for conditions with a deadline, and the emulated UR
+//! controller served over real Modbus TCP and stepped in real time.
+
+use std::net::SocketAddr;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use anyhow::Context as _;
+use plyfollow_io::ZenohArgs;
+use plyfollow_sim::ur::{self, LinkFaults, UrConfig, UrSim};
+
+/// A loopback TCP port that was free a moment ago.
+pub fn free_port() -> anyhow::Result<u16> {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").context("binding a free loopback port")?;
+    Ok(l.local_addr()?.port())
+}
+
+/// Two Zenoh peers connected to each other on a free loopback port: the first listens, the
+/// second connects (multicast scouting off, so tests never see each other).
+pub async fn zenoh_pair() -> anyhow::Result<(zenoh::Session, zenoh::Session)> {
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port()?);
+    let a = ZenohArgs::listen_on(&endpoint).open().await?;
+    let b = ZenohArgs::connect_to(&endpoint).open().await?;
+    Ok((a, b))
+}
+
+/// Polls `f` every 2 ms until it holds or `timeout` passes; whether it held.
+pub async fn wait_until(timeout: Duration, mut f: impl FnMut() -> bool) -> bool {
+    let end = Instant::now() + timeout;
+    loop {
+        if f() {
+            return true;
+        }
+        if Instant::now() >= end {
+            return false;
+        }
+        tokio::time::sleep(Duration::from_millis(2)).await;
+    }
+}
+
+/// Locks a mutex, ignoring poisoning (a failed assertion elsewhere must not hide this one).
+pub fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+/// The emulated UR controller: its Modbus TCP server on a loopback port (a tokio task) and a
+/// thread stepping it at its own rate with absolute deadlines, like `plyfollow-sim serve`.
+pub struct UrRig {
+    /// Where the server listens.
+    pub addr: SocketAddr,
+    /// The controller model (locked briefly by the server and the stepper).
+    pub ur: Arc<Mutex<UrSim>>,
+    /// The server's link faults (drop connections, refuse, latency).
+    pub link: Arc<LinkFaults>,
+    server: Option<tokio::task::JoinHandle<std::io::Result<()>>>,
+    stop: Arc<AtomicBool>,
+    stepper: Option<JoinHandle<()>>,
+}
+
+impl UrRig {
+    /// A controller with `config`, served on a free loopback port and stepped in real time.
+    pub async fn start(config: &UrConfig) -> anyhow::Result<UrRig> {
+        let sim = UrSim::new(config)?;
+        let period = Duration::from_secs_f64(sim.period_s());
+        let listener = ur::bind("127.0.0.1:0").await?;
+        let addr = listener.local_addr()?;
+        let ur = Arc::new(Mutex::new(sim));
+        let link = Arc::new(LinkFaults::new());
+        let server = tokio::spawn(ur::serve(listener, ur.clone(), link.clone()));
+        let stop = Arc::new(AtomicBool::new(false));
+        let (s, u) = (stop.clone(), ur.clone());
+        let stepper = std::thread::Builder::new().name("ur-sim".into()).spawn(move || {
+            let start = Instant::now();
+            let mut k: u32 = 0;
+            while !s.load(Ordering::SeqCst) {
+                lock(&u).step();
+                k += 1;
+                let deadline = start + period * k;
+                let now = Instant::now();
+                if now < deadline {
+                    std::thread::sleep(deadline - now);
+                }
+            }
+        })?;
+        Ok(UrRig {
+            addr,
+            ur,
+            link,
+            server: Some(server),
+            stop,
+            stepper: Some(stepper),
+        })
+    }
+
+    /// The default e-Series controller (500 Hz).
+    pub async fn default_controller() -> anyhow::Result<UrRig> {
+        UrRig::start(&UrConfig::default()).await
+    }
+
+    /// Runs `f` on the controller model under its lock.
+    pub fn sim<R>(&self, f: impl FnOnce(&mut UrSim) -> R) -> R {
+        f(&mut lock(&self.ur))
+    }
+
+    /// Registers `first..first + count` as the controller holds them now.
+    pub fn regs(&self, first: u16, count: u16) -> Vec<u16> {
+        self.sim(|s| s.read_registers(first, count)).unwrap_or_default()
+    }
+
+    /// The controller goes away: the server stops accepting and every open connection ends. The
+    /// controller model keeps running.
+    pub async fn take_down(&mut self) {
+        if let Some(s) = self.server.take() {
+            s.abort();
+            // Wait until the listener is really closed, then end the connections.
+            let _ = s.await;
+        }
+        self.link.drop_connections();
+    }
+
+    /// The controller comes back on the same address (the same model, registers kept).
+    pub async fn bring_up(&mut self) -> anyhow::Result<()> {
+        let listener = ur::bind(&self.addr.to_string()).await?;
+        self.server = Some(tokio::spawn(ur::serve(listener, self.ur.clone(), self.link.clone())));
+        Ok(())
+    }
+}
+
+impl Drop for UrRig {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::SeqCst);
+        if let Some(s) = self.server.take() {
+            s.abort();
+        }
+        self.link.drop_connections();
+        if let Some(t) = self.stepper.take() {
+            let _ = t.join();
+        }
+    }
+}
