@@ -1,0 +1,79 @@
+//! The URScript follower (`config/urscript/plyfollow_follower.script`) and the emulated follower
+//! (`firmware-sim/src/ur/mod.rs`) implement the same numbered rules, in the same order.
+
+#![allow(clippy::unwrap_used)]
+
+use std::path::PathBuf;
+
+fn repo_file(rel: &str) -> String {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..").join(rel);
+    std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+/// `F` followed by digits at the start of `s`, if any.
+fn rule_id(s: &str) -> Option<String> {
+    let digits: String = s.strip_prefix('F')?.chars().take_while(char::is_ascii_digit).collect();
+    (!digits.is_empty()).then(|| format!("F{digits}"))
+}
+
+/// The follower rules the simulator documents: lines `//! - **F4 (accept).**` or `//! - **F1.**`.
+fn documented_rules(text: &str) -> Vec<String> {
+    text.lines()
+        .filter_map(|l| l.trim_start().strip_prefix("//! - **"))
+        .filter_map(rule_id)
+        .collect()
+}
+
+/// The script's rule tags (`# F4: …`) in the order they appear, one entry per run of lines.
+fn script_tags(text: &str) -> Vec<String> {
+    let mut tags: Vec<String> = Vec::new();
+    for line in text.lines() {
+        let Some((_, comment)) = line.split_once('#') else {
+            continue;
+        };
+        let comment = comment.trim_start();
+        if let Some(id) = rule_id(comment)
+            && comment[id.len()..].starts_with(':')
+            && tags.last() != Some(&id)
+        {
+            tags.push(id);
+        }
+    }
+    tags
+}
+
+#[test]
+fn the_script_tags_every_rule_of_the_simulator_in_order() {
+    let docs = documented_rules(&repo_file("firmware-sim/src/ur/mod.rs"));
+    let script = script_tags(&repo_file("config/urscript/plyfollow_follower.script"));
+    let expected: Vec<String> = (0..=9).map(|i| format!("F{i}")).collect();
+    assert!(
+        expected.iter().all(|r| docs.contains(r)),
+        "the simulator's docs should list F0–F9, found {docs:?}"
+    );
+    for r in &docs {
+        assert!(
+            script.contains(r),
+            "rule {r} is documented for the simulator but not tagged in the script"
+        );
+    }
+    for r in &script {
+        assert!(
+            docs.contains(r),
+            "rule {r} is tagged in the script but not documented for the simulator"
+        );
+    }
+    assert_eq!(
+        script, docs,
+        "each rule's lines in the script must be contiguous and in the documented order"
+    );
+}
+
+#[test]
+fn the_parsers_see_what_they_should() {
+    let docs = "//! - **F0 (program start).** x\n//! - **F1.** y\n//! - **M1 (`speedl`).** z\n//! text F2\n";
+    assert_eq!(documented_rules(docs), ["F0", "F1"]);
+    let script = "  # F0: a\n  x = 1  # F0: b\n# F1: c\n# F10 is not a tag\n  # F2 missing colon\n# F1: again\n";
+    assert_eq!(script_tags(script), ["F0", "F1"]);
+    assert_eq!(script_tags("# F1: a\n# F0: b\n# F1: c\n"), ["F1", "F0", "F1"], "out of order shows");
+}
