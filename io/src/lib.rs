@@ -1,6 +1,6 @@
 //! plyfollow's edges: Zenoh key expressions and message codecs, the Zenoh command-line
-//! conventions, depth PNGs, the tract estimator and the perception node (the control node, the
-//! UR bridge and the rest of the `plyfollow` CLI come in later issues).
+//! conventions, depth PNGs, the tract estimator, the perception node and the control node (the UR
+//! bridge and the rest of the `plyfollow` CLI come in later issues).
 //!
 //! Everything that crosses a process boundary is defined here once, so the simulator, the nodes
 //! and outside tools agree on it (DESIGN.md §4).
@@ -25,6 +25,7 @@ pub use msg::control::{CommandMode, ControlCounters, ControlStatus, LoopStats, O
 pub use msg::robot::{LinkState, RobotState};
 pub use msg::truth::SimTruth;
 pub use clock::Clock;
+pub use control::{ControlError, ControlLoop, ControlNode, ControlOptions, ControlReport, LoopPorts, LoopWindow, TickRecord};
 pub use perception::{PerceptionError, PerceptionNode, PerceptionOptions};
 
 /// An error and its causes on one line, `outer: cause: …`, leaving out a cause whose text the
