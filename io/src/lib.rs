@@ -1,7 +1,8 @@
 //! plyfollow's edges: Zenoh key expressions and message codecs, the Zenoh command-line
-//! conventions, depth PNGs, the tract estimator, the perception node and the UR bridge ([`ur`]:
-//! the Modbus register codec and the [`UrBridge`] node; the control node and the rest of the
-//! `plyfollow` CLI come in later issues).
+//! conventions, depth PNGs, the tract estimator, configuration files ([`config`]), the edge clock
+//! ([`clock`]) and the nodes: perception ([`PerceptionNode`]), the fixed-rate control node
+//! ([`ControlNode`]) and the UR bridge ([`ur`]: the Modbus register codec and [`UrBridge`]); the
+//! `plyfollow` CLI lives in `src/bin/plyfollow/`.
 //!
 //! Everything that crosses a process boundary is defined here once, so the simulator, the nodes
 //! and outside tools agree on it (DESIGN.md §4).
@@ -26,6 +27,7 @@ pub use msg::depth::{DEPTH_FRAME_ENCODING, DepthFrame, DepthPixels, FrameError};
 pub use msg::estimate::{Estimate, MaskHint, PerceptionCounters, PerceptionStatus, Stats};
 pub use msg::robot::{LinkState, RobotState};
 pub use msg::truth::SimTruth;
+pub use control::{ControlError, ControlLoop, ControlNode, ControlOptions, ControlReport, LoopPorts, LoopWindow, TickRecord};
 pub use perception::{PerceptionError, PerceptionNode, PerceptionOptions};
 pub use ur::{BridgeCounters, BridgeError, BridgeReport, UrBridge, UrBridgeOptions};
 
