@@ -1,4 +1,6 @@
-//! The simulator's configuration file (`config/sim.toml`).
+//! The simulator's configuration: the `[sim]` table of `config/sim.toml` (with the cell name at
+//! the top level; the file's other tables are plyfollow's own, `plyfollow_io::config`, and are
+//! checked here too, so a file `plyfollow-sim` accepts is one `plyfollow run` accepts).
 //!
 //! Every table and key is optional (the defaults are a 60×90 cm prepreg ply held by a UR e-series
 //! arm and seen by an Azure Kinect in WFOV 2×2 binned mode); unknown keys are errors. Loading
@@ -17,11 +19,12 @@ use crate::person::Body;
 use crate::ply::{GraspConfig, Material, PlyConfig};
 use crate::ur::{FaultSchedule, UrConfig};
 
-/// The whole file.
+/// The `[sim]` table (and the file's `cell`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SimConfig {
-    /// The cell name: keys live under `plyfollow/<cell>`.
+    /// The cell name: keys live under `plyfollow/<cell>` (the file's top-level `cell`).
+    #[serde(skip)]
     pub cell: String,
     /// The seed of every random thing in the world (sensor noise, dark spots).
     pub seed: u64,
@@ -58,6 +61,29 @@ impl Default for SimConfig {
             dataset: DatasetSection::default(),
         }
     }
+}
+
+/// The whole SIL file as the simulator reads it: plyfollow's tables are checked by
+/// `plyfollow_io::config` on the same text.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SilFile {
+    #[serde(default = "default_cell")]
+    cell: String,
+    #[serde(default)]
+    sim: SimConfig,
+    #[serde(default, rename = "ur")]
+    _ur: Option<toml::Value>,
+    #[serde(default, rename = "perception")]
+    _perception: Option<toml::Value>,
+    #[serde(default, rename = "control")]
+    _control: Option<toml::Value>,
+    #[serde(default, rename = "core")]
+    _core: Option<toml::Value>,
+}
+
+fn default_cell() -> String {
+    plyfollow_io::keys::DEFAULT_CELL.to_owned()
 }
 
 /// `[ply]`.
@@ -109,6 +135,9 @@ pub struct CameraSection {
     pub eye: [f64; 3],
     /// A point the optical axis passes through, in the flange frame, metres.
     pub target: [f64; 3],
+    /// Render depth frames. Off: no frame is rendered or published on `camera/depth`, only the
+    /// truth on `sim/truth` at the camera's rate (for runs whose estimate is the truth stand-in).
+    pub render: bool,
 }
 
 impl Default for CameraSection {
@@ -121,6 +150,7 @@ impl Default for CameraSection {
             delay_ms: 45.0,
             eye: [0.0, 0.0, 0.45],
             target: [0.0, 0.35, -0.25],
+            render: true,
         }
     }
 }
@@ -217,7 +247,7 @@ pub enum ConfigError {
     Invalid {
         /// The file.
         path: PathBuf,
-        /// The key path, e.g. `camera.rate_hz`.
+        /// The key path, e.g. `sim.camera.rate_hz`.
         key: String,
         /// What is wrong, with the value.
         problem: String,
@@ -269,12 +299,22 @@ impl SimConfig {
         Self::parse(&text, path)
     }
 
-    /// Parses and checks TOML text; `path` names it in messages and anchors `scenarios_dir`.
+    /// Parses and checks TOML text (the whole file: `cell`, plyfollow's tables and `[sim]`);
+    /// `path` names it in messages and anchors `scenarios_dir`.
     pub fn parse(text: &str, path: &Path) -> Result<Resolved, ConfigError> {
-        let config: SimConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
+        let file: SilFile = toml::from_str(text).map_err(|e| ConfigError::Parse {
             path: path.to_owned(),
-            message: e.to_string(),
+            message: e.to_string().trim_end().to_owned(),
         })?;
+        plyfollow_io::config::Config::parse(text, path).map_err(|e| match e {
+            plyfollow_io::config::ConfigError::Invalid { path, key, problem } => ConfigError::Invalid { path, key, problem },
+            other => ConfigError::Parse {
+                path: path.to_owned(),
+                message: other.to_string(),
+            },
+        })?;
+        let mut config = file.sim;
+        config.cell = file.cell;
         config.resolve(path)
     }
 
@@ -282,7 +322,7 @@ impl SimConfig {
     pub fn resolve(self, path: &Path) -> Result<Resolved, ConfigError> {
         let invalid = |key: &str, problem: String| ConfigError::Invalid {
             path: path.to_owned(),
-            key: key.to_owned(),
+            key: if key == "cell" { key.to_owned() } else { format!("sim.{key}") },
             problem,
         };
         plyfollow_io::Keys::for_cell(&self.cell).map_err(|e| invalid("cell", e.to_string()))?;

@@ -11,13 +11,19 @@
 //! - [`serve`] — the world against the wall clock, on Modbus and Zenoh.
 //! - [`dataset`] — synthetic datasets in the format of DESIGN.md §6.
 //! - [`config`] — `config/sim.toml`.
+//! - [`cell`] — [`cell::SilCell`], the simulated cell and the real nodes in one process.
+//! - [`demo`] — `plyfollow-sim demo`: a scenario, a summary, a plot.
+//! - [`truth_estimator`] — the truth stand-in for perception (a test stand-in, not a model).
 
 pub mod camera;
+pub mod cell;
 pub mod config;
 pub mod dataset;
+pub mod demo;
 pub mod figure;
 pub mod person;
 pub mod ply;
 pub mod serve;
+pub mod truth_estimator;
 pub mod ur;
 pub mod world;

@@ -2,6 +2,8 @@
 //!
 //! - `serve`: the emulated UR controller on Modbus TCP, the depth camera and the truth on Zenoh,
 //!   the person playing a scenario, against the wall clock.
+//! - `demo`: the closed loop with the real nodes, a summary and a plot (the README's main
+//!   command).
 //! - `dataset`: a synthetic dataset (DESIGN.md §6), resumable, on all cores.
 //! - `figure`: depth frames of the ply at rest and under each kind of deformation.
 //! - `scenarios`: the person scenarios available.
@@ -12,11 +14,14 @@ use std::time::Duration;
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
 use plyfollow_io::ZenohArgs;
+use plyfollow_sim::cell::{CellOptions, EstimatorChoice};
 use plyfollow_sim::config::{Resolved, SimConfig};
 use plyfollow_sim::dataset::{self, RunOptions};
+use plyfollow_sim::demo;
 use plyfollow_sim::figure;
 use plyfollow_sim::person::Scenario;
 use plyfollow_sim::serve::{ServeOptions, serve};
+use plyfollow_sim::truth_estimator::TruthOptions;
 
 #[derive(Parser)]
 #[command(
@@ -45,6 +50,40 @@ enum Command {
         /// Stop after this many seconds (default: until Ctrl-C).
         #[arg(long)]
         duration_s: Option<f64>,
+        #[command(flatten)]
+        zenoh: ZenohArgs,
+    },
+    /// The closed loop: the simulated cell and the real nodes (perception, control, the UR
+    /// bridge over Modbus TCP), a scripted person and operator; prints a summary and writes a plot.
+    Demo {
+        /// The SIL configuration (plyfollow's tables and [sim]).
+        #[arg(long, default_value = "config/sim.toml")]
+        config: PathBuf,
+        /// The person's scenario.
+        #[arg(long, default_value = "follow_demo")]
+        scenario: String,
+        /// What estimates the deformation: the model (perception.model or --model), or the
+        /// simulator's true state with delay and noise, a test stand-in until a model is shipped.
+        #[arg(long, value_enum, default_value_t = EstimatorKind::Model)]
+        estimator: EstimatorKind,
+        /// The model folder (overrides perception.model).
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// Truth stand-in: delay added after the camera's, ms.
+        #[arg(long, default_value_t = 20.0)]
+        truth_delay_ms: f64,
+        /// Truth stand-in: noise on x, y, z (standard deviation), mm.
+        #[arg(long, default_value_t = 2.0)]
+        truth_noise_mm: f64,
+        /// Truth stand-in: noise on ry, rz (standard deviation), degrees.
+        #[arg(long, default_value_t = 0.3)]
+        truth_noise_deg: f64,
+        /// Where the plot and the summary go.
+        #[arg(long, default_value = "demo-output")]
+        out: PathBuf,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
         #[command(flatten)]
         zenoh: ZenohArgs,
     },
@@ -95,6 +134,15 @@ enum Command {
     },
 }
 
+/// What estimates in the demo.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum EstimatorKind {
+    /// The perception node with the model.
+    Model,
+    /// The truth stand-in (a test stand-in, not a model).
+    Truth,
+}
+
 fn load(path: &std::path::Path) -> Result<Resolved> {
     Ok(SimConfig::load(path)?)
 }
@@ -134,6 +182,7 @@ fn run(cli: Cli) -> Result<()> {
                 modbus,
                 duration: duration_s.map(Duration::from_secs_f64),
                 stop: None,
+                epoch: None,
             };
             let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
             let report = rt.block_on(serve(cfg, script, opts))?;
@@ -141,6 +190,46 @@ fn run(cli: Cli) -> Result<()> {
                 "plyfollow-sim: {} controller cycles, {} frames published, {} dropped, {} overruns",
                 report.steps, report.frames, report.frames_dropped, report.overruns
             );
+            Ok(())
+        }
+        Command::Demo {
+            config,
+            scenario,
+            estimator,
+            model,
+            truth_delay_ms,
+            truth_noise_mm,
+            truth_noise_deg,
+            out,
+            quiet,
+            zenoh,
+        } => {
+            for (flag, v) in [
+                ("--truth-delay-ms", truth_delay_ms),
+                ("--truth-noise-mm", truth_noise_mm),
+                ("--truth-noise-deg", truth_noise_deg),
+            ] {
+                if !(v.is_finite() && (0.0..=1000.0).contains(&v)) {
+                    bail!("{flag} {v}: must be in [0, 1000]");
+                }
+            }
+            let estimator = match estimator {
+                EstimatorKind::Model => EstimatorChoice::Model(model),
+                EstimatorKind::Truth => EstimatorChoice::Truth(TruthOptions {
+                    delay: Duration::from_secs_f64(truth_delay_ms * 1e-3),
+                    noise_m: truth_noise_mm * 1e-3,
+                    noise_rad: truth_noise_deg.to_radians(),
+                    seed: 1,
+                }),
+            };
+            let opts = CellOptions {
+                scenario: Some(scenario),
+                estimator,
+                zenoh,
+                ..CellOptions::new(config)
+            };
+            let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+            rt.block_on(demo::run_demo(opts, &out, !quiet))?;
             Ok(())
         }
         Command::Dataset {

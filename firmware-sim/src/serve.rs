@@ -61,6 +61,9 @@ pub struct ServeOptions {
     pub duration: Option<Duration>,
     /// Stop when this is notified (for programs that embed the simulator).
     pub stop: Option<Arc<tokio::sync::Notify>>,
+    /// Set to the UNIX time (µs) of virtual time 0 once the world starts (for programs that
+    /// embed the simulator and measure scenario time).
+    pub epoch: Option<Arc<std::sync::OnceLock<u64>>>,
 }
 
 /// What a serve run did.
@@ -105,7 +108,16 @@ pub async fn serve(cfg: Resolved, script: PersonScript, opts: ServeOptions) -> R
         .duration_since(UNIX_EPOCH)
         .map(|d| d.as_micros() as u64)
         .unwrap_or(0);
-    let world = SimWorld::new(cfg, script, epoch_us)?;
+    let mut world = SimWorld::new(cfg, script, epoch_us)?;
+    // Building the world settles the ply (seconds of virtual time, a fraction of a second of
+    // real time): virtual time 0 is when the world starts running, so stamps stay true to the
+    // wall clock.
+    let built_us = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_micros() as u64)
+        .unwrap_or(epoch_us);
+    world.shift_epoch(built_us.saturating_sub(epoch_us));
+    let epoch_us = epoch_us.max(built_us);
     let period = Duration::from_micros(world.period_us());
     let (ur_state, link) = (world.ur(), world.link());
     let mut server = tokio::spawn(ur::serve(listener, ur_state.clone(), link));
@@ -140,6 +152,9 @@ pub async fn serve(cfg: Resolved, script: PersonScript, opts: ServeOptions) -> R
     let (frame_tx, mut frame_rx) = mpsc::channel::<Captured>(8);
     let (fault_tx, fault_rx) = std::sync::mpsc::channel::<FaultRequest>();
     let dropped = Arc::new(AtomicU64::new(0));
+    if let Some(e) = &opts.epoch {
+        let _ = e.set(epoch_us);
+    }
     let world_thread = {
         let stop = stop.clone();
         let dropped = dropped.clone();
@@ -172,8 +187,10 @@ pub async fn serve(cfg: Resolved, script: PersonScript, opts: ServeOptions) -> R
             _ = &mut stop_requested => break Ok(()),
             c = frame_rx.recv() => match c {
                 Some(c) => {
-                    let bytes = match c.frame.encode() { Ok(b) => b, Err(e) => break Err(ServeError::World(e.into())) };
-                    if let Err(e) = depth_pub.put(bytes).await { warn!(error = %e, "camera/depth put failed"); }
+                    if c.rendered {
+                        let bytes = match c.frame.encode() { Ok(b) => b, Err(e) => break Err(ServeError::World(e.into())) };
+                        if let Err(e) = depth_pub.put(bytes).await { warn!(error = %e, "camera/depth put failed"); }
+                    }
                     match serde_json::to_vec(&c.truth) {
                         Ok(j) => if let Err(e) = truth_pub.put(j).await { warn!(error = %e, "sim/truth put failed"); },
                         Err(e) => warn!(error = %e, "sim/truth encode failed"),

@@ -50,8 +50,11 @@ pub enum SimError {
 pub struct Captured {
     /// When it may be published, µs of virtual time (exposure + delay).
     pub publish_at_us: u64,
-    /// The frame, stamped at exposure.
+    /// The frame, stamped at exposure. When `camera.render` is off its pixels are empty (no
+    /// frame is rendered, only the truth is kept).
     pub frame: DepthFrame,
+    /// Whether the frame was rendered (`camera.render`).
+    pub rendered: bool,
     /// The true state at exposure.
     pub truth: SimTruth,
 }
@@ -241,18 +244,21 @@ impl SimWorld {
             self.cfg.grasp.hands_w(self.cfg.material.width_m, h_w),
             self.cfg.config.world.floor_z_m,
         );
-        let camera = tcp * self.cfg.flange_to_camera;
-        let seed = mix(self.cfg.config.seed, self.seq);
-        let meshes = scene(&self.ply, &self.floor, &body);
-        self.renderer
-            .render(&camera, &meshes, &self.cfg.config.camera.sensor, seed, &mut self.image)?;
+        let rendered = self.cfg.config.camera.render;
+        if rendered {
+            let camera = tcp * self.cfg.flange_to_camera;
+            let seed = mix(self.cfg.config.seed, self.seq);
+            let meshes = scene(&self.ply, &self.floor, &body);
+            self.renderer
+                .render(&camera, &meshes, &self.cfg.config.camera.sensor, seed, &mut self.image)?;
+        }
         let stamp_us = self.epoch_us + self.now_us;
         let frame = DepthFrame {
             seq: self.seq,
             stamp_us,
             width: self.image.width,
             height: self.image.height,
-            pixels: DepthPixels::Millimetres(self.image.data.clone()),
+            pixels: DepthPixels::Millimetres(if rendered { self.image.data.clone() } else { Vec::new() }),
         };
         let tcp_vec = PoseVec::from_isometry(tcp);
         let t = tcp_vec.translation;
@@ -270,6 +276,7 @@ impl SimWorld {
         self.pending.push_back(Captured {
             publish_at_us: self.now_us + delay_us,
             frame,
+            rendered,
             truth,
         });
         self.seq += 1;

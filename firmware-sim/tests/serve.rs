@@ -31,6 +31,7 @@ async fn serve_publishes_stamped_frames_and_answers_modbus_and_unlocks_on_reques
         modbus: Some(modbus.clone()),
         duration: None,
         stop: Some(stop.clone()),
+        epoch: None,
     };
     let server = tokio::spawn(serve(cfg, common::script("stand_still"), opts));
 
@@ -139,6 +140,7 @@ async fn a_modbus_port_in_use_is_a_clear_error_naming_the_address() {
         modbus: Some(addr.clone()),
         duration: Some(Duration::from_secs(1)),
         stop: None,
+        epoch: None,
     };
     let e = serve(common::shipped(), common::script("stand_still"), opts).await.unwrap_err();
     assert!(matches!(e, ServeError::Modbus(_)), "{e}");

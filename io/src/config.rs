@@ -1,1 +1,414 @@
-//! `plyfollow.toml` / `sim.toml`: the configuration of a cell (in progress).
+//! The configuration of a cell: `config/plyfollow.toml` (a real cell) and `config/sim.toml`
+//! (software in the loop).
+//!
+//! Every table and key is optional; unknown keys are errors. A loading error names the file, the
+//! key path and the problem. The tables:
+//!
+//! | table | what |
+//! | --- | --- |
+//! | `cell` | the cell name: Zenoh keys live under `plyfollow/<cell>` |
+//! | `[ur]` | the UR controller's Modbus TCP address, the poll rate, timeouts |
+//! | `[perception]` | the model folder, the camera's frame size, mask hints |
+//! | `[control]` | the control node: status rate, command validity |
+//! | `[core]` | every parameter of the control core (`plyfollow_core::Params`), including the tick period `control_period_us` (the control rate) |
+//! | `[sim]` | the simulated cell (`plyfollow-sim`); plyfollow itself does not read it — `plyfollow-sim` checks it |
+//!
+//! Paths (`perception.model`) are relative to the file's folder.
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use plyfollow_core::Params;
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use crate::keys::{DEFAULT_CELL, Keys};
+
+/// The whole file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    /// The cell name (letters, digits, `-`, `_`).
+    pub cell: String,
+    /// The UR controller.
+    pub ur: UrSection,
+    /// The perception node.
+    pub perception: PerceptionSection,
+    /// The control node.
+    pub control: ControlSection,
+    /// The control core's parameters.
+    pub core: Params,
+    /// The simulator's tables, read by `plyfollow-sim` (opaque here).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sim: Option<toml::Table>,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config {
+            cell: DEFAULT_CELL.to_owned(),
+            ur: UrSection::default(),
+            perception: PerceptionSection::default(),
+            control: ControlSection::default(),
+            core: Params::default(),
+            sim: None,
+        }
+    }
+}
+
+/// `[ur]`: the link to the controller (DESIGN.md §5).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct UrSection {
+    /// The controller's Modbus TCP server, `host:port` (UR: port 502).
+    pub address: String,
+    /// Polls of the controller's state per second (at least 50).
+    pub poll_hz: f64,
+    /// The follower's watchdog (register 138): it stops the robot when the command sequence has
+    /// not advanced for this long, ms.
+    pub command_timeout_ms: u16,
+    /// Longest wait for one Modbus request, ms.
+    pub request_timeout_ms: u64,
+    /// First wait before reconnecting after the link was lost, ms (doubles up to the maximum).
+    pub reconnect_min_ms: u64,
+    /// Longest wait between reconnection attempts, ms.
+    pub reconnect_max_ms: u64,
+}
+
+impl Default for UrSection {
+    fn default() -> Self {
+        UrSection {
+            address: "127.0.0.1:5020".to_owned(),
+            poll_hz: 125.0,
+            command_timeout_ms: 100,
+            request_timeout_ms: 100,
+            reconnect_min_ms: 100,
+            reconnect_max_ms: 2000,
+        }
+    }
+}
+
+/// `[perception]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PerceptionSection {
+    /// The model folder (`model.toml` and its ONNX members), relative to this file. Its card
+    /// holds the preprocessing parameters the model was trained with.
+    pub model: PathBuf,
+    /// The camera's frame size `[width, height]`; absent: taken from the first frame.
+    pub frame_size: Option<[u32; 2]>,
+    /// Apply the mask hints on `camera/mask`; frames without a recent hint are skipped.
+    pub use_mask: bool,
+    /// How many frames a mask hint may be away from the frame it is applied to.
+    pub mask_max_age_frames: u64,
+    /// Frames whose model input has fewer valid pixels than this share are skipped.
+    pub min_valid_fraction: f64,
+    /// `perception/status` messages per second.
+    pub status_hz: f64,
+}
+
+impl Default for PerceptionSection {
+    fn default() -> Self {
+        PerceptionSection {
+            model: PathBuf::from("../models/plyfollow-compact"),
+            frame_size: None,
+            use_mask: false,
+            mask_max_age_frames: 2,
+            min_valid_fraction: 0.2,
+            status_hz: 1.0,
+        }
+    }
+}
+
+/// `[control]`: the control node around the core (the tick period is `core.control_period_us`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ControlSection {
+    /// `control/status` messages per second.
+    pub status_hz: f64,
+    /// How long each command stays valid, ms: the bridge stops the robot when no newer command
+    /// came by then.
+    pub command_valid_for_ms: f64,
+}
+
+impl Default for ControlSection {
+    fn default() -> Self {
+        ControlSection {
+            status_hz: 10.0,
+            command_valid_for_ms: 50.0,
+        }
+    }
+}
+
+/// A configuration that cannot be used.
+#[derive(Debug, Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("cannot read {path}: {source}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// The TOML is malformed, has an unknown key or a value of the wrong type.
+    #[error("{path}: {message}")]
+    Parse {
+        /// The file.
+        path: PathBuf,
+        /// The parser's message, with the line and the key.
+        message: String,
+    },
+    /// A value is out of range.
+    #[error("{path}: {key}: {problem}")]
+    Invalid {
+        /// The file.
+        path: PathBuf,
+        /// The key path, e.g. `ur.poll_hz`.
+        key: String,
+        /// What is wrong, with the value.
+        problem: String,
+    },
+}
+
+/// A checked configuration, with paths resolved against the file's folder.
+#[derive(Debug, Clone)]
+pub struct Loaded {
+    /// The file as written.
+    pub config: Config,
+    /// The file it came from.
+    pub path: PathBuf,
+    /// The cell's keys.
+    pub keys: Keys,
+    /// `perception.model`, relative to the working directory.
+    pub model_dir: PathBuf,
+}
+
+impl Loaded {
+    /// The poll period of `[ur]`.
+    pub fn ur_poll_period(&self) -> Duration {
+        Duration::from_secs_f64(1.0 / self.config.ur.poll_hz)
+    }
+
+    /// The status period of `[control]`.
+    pub fn control_status_period(&self) -> Duration {
+        Duration::from_secs_f64(1.0 / self.config.control.status_hz)
+    }
+
+    /// How long a command stays valid.
+    pub fn command_valid_for(&self) -> Duration {
+        Duration::from_secs_f64(self.config.control.command_valid_for_ms * 1e-3)
+    }
+
+    /// The UR bridge's options from `[ur]`.
+    pub fn bridge_options(&self) -> crate::ur::UrBridgeOptions {
+        let ur = &self.config.ur;
+        crate::ur::UrBridgeOptions {
+            address: ur.address.clone(),
+            poll_period: self.ur_poll_period(),
+            command_timeout_ms: ur.command_timeout_ms,
+            request_timeout: Duration::from_millis(ur.request_timeout_ms),
+            reconnect_min: Duration::from_millis(ur.reconnect_min_ms),
+            reconnect_max: Duration::from_millis(ur.reconnect_max_ms),
+            ..crate::ur::UrBridgeOptions::default()
+        }
+    }
+
+    /// The perception node's options from `[perception]` and the model card's preprocessing.
+    pub fn perception_options(&self, preprocess: plyfollow_core::PreprocessParams) -> crate::PerceptionOptions {
+        let p = &self.config.perception;
+        crate::PerceptionOptions {
+            preprocess,
+            frame_size: p.frame_size.map(|[w, h]| (w, h)),
+            use_mask: p.use_mask,
+            mask_max_age_frames: p.mask_max_age_frames,
+            min_valid_fraction: p.min_valid_fraction,
+            status_period: self.perception_status_period(),
+        }
+    }
+
+    /// The status period of `[perception]`.
+    pub fn perception_status_period(&self) -> Duration {
+        Duration::from_secs_f64(1.0 / self.config.perception.status_hz)
+    }
+}
+
+impl Config {
+    /// Reads and checks a file.
+    pub fn load(path: &Path) -> Result<Loaded, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
+        Self::parse(&text, path)
+    }
+
+    /// Parses and checks TOML text; `path` names it in messages and anchors relative paths.
+    pub fn parse(text: &str, path: &Path) -> Result<Loaded, ConfigError> {
+        let config: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: path.to_owned(),
+            message: e.to_string().trim_end().to_owned(),
+        })?;
+        config.check(path)
+    }
+
+    /// Checks the values and resolves paths against `path`'s folder.
+    pub fn check(self, path: &Path) -> Result<Loaded, ConfigError> {
+        let invalid = |key: &str, problem: String| ConfigError::Invalid {
+            path: path.to_owned(),
+            key: key.to_owned(),
+            problem,
+        };
+        let keys = Keys::for_cell(&self.cell).map_err(|e| invalid("cell", e.to_string()))?;
+        let ur = &self.ur;
+        if ur.address.trim().is_empty() || !ur.address.contains(':') {
+            return Err(invalid(
+                "ur.address",
+                format!("{:?} must be host:port, e.g. 192.168.1.10:502", ur.address),
+            ));
+        }
+        if !(ur.poll_hz.is_finite() && (50.0..=1000.0).contains(&ur.poll_hz)) {
+            return Err(invalid("ur.poll_hz", format!("{} must be in [50, 1000] Hz", ur.poll_hz)));
+        }
+        if ur.command_timeout_ms == 0 {
+            return Err(invalid(
+                "ur.command_timeout_ms",
+                "0 must be at least 1 ms (0 would mean the follower's own default)".to_owned(),
+            ));
+        }
+        for (key, v) in [
+            ("ur.request_timeout_ms", ur.request_timeout_ms),
+            ("ur.reconnect_min_ms", ur.reconnect_min_ms),
+        ] {
+            if !(1..=60_000).contains(&v) {
+                return Err(invalid(key, format!("{v} must be in 1..=60000 ms")));
+            }
+        }
+        if ur.reconnect_max_ms < ur.reconnect_min_ms || ur.reconnect_max_ms > 600_000 {
+            return Err(invalid(
+                "ur.reconnect_max_ms",
+                format!(
+                    "{} must be at least ur.reconnect_min_ms ({}) and at most 600000",
+                    ur.reconnect_max_ms, ur.reconnect_min_ms
+                ),
+            ));
+        }
+        let p = &self.perception;
+        if let Some([w, h]) = p.frame_size
+            && (w == 0 || h == 0 || w > 8192 || h > 8192)
+        {
+            return Err(invalid(
+                "perception.frame_size",
+                format!("[{w}, {h}] must be in 1..=8192 pixels each"),
+            ));
+        }
+        if !(p.min_valid_fraction.is_finite() && (0.0..=1.0).contains(&p.min_valid_fraction)) {
+            return Err(invalid(
+                "perception.min_valid_fraction",
+                format!("{} must be in [0, 1]", p.min_valid_fraction),
+            ));
+        }
+        if !(p.status_hz.is_finite() && p.status_hz > 0.0 && p.status_hz <= 100.0) {
+            return Err(invalid("perception.status_hz", format!("{} must be in (0, 100] Hz", p.status_hz)));
+        }
+        let c = &self.control;
+        if !(c.status_hz.is_finite() && c.status_hz > 0.0 && c.status_hz <= 1000.0) {
+            return Err(invalid("control.status_hz", format!("{} must be in (0, 1000] Hz", c.status_hz)));
+        }
+        let period_ms = self.core.control_period_us.micros as f64 * 1e-3;
+        if !(c.command_valid_for_ms.is_finite() && c.command_valid_for_ms >= period_ms && c.command_valid_for_ms <= 1000.0) {
+            return Err(invalid(
+                "control.command_valid_for_ms",
+                format!(
+                    "{} must be at least one control period ({period_ms} ms, core.control_period_us) and at most 1000 ms",
+                    c.command_valid_for_ms
+                ),
+            ));
+        }
+        if f64::from(ur.command_timeout_ms) < period_ms {
+            return Err(invalid(
+                "ur.command_timeout_ms",
+                format!(
+                    "{} ms is shorter than one control period ({period_ms} ms): the follower's watchdog would stop the robot between commands",
+                    ur.command_timeout_ms
+                ),
+            ));
+        }
+        self.core
+            .validate()
+            .map_err(|e| invalid(&format!("core.{}", e.param), e.problem.to_owned()))?;
+        if !(1_000..=100_000).contains(&self.core.control_period_us.micros) {
+            return Err(invalid(
+                "core.control_period_us",
+                format!(
+                    "{} must be in 1000..=100000 µs (1 kHz to 10 Hz)",
+                    self.core.control_period_us.micros
+                ),
+            ));
+        }
+        let base = path.parent().unwrap_or(Path::new("."));
+        let model_dir = base.join(&self.perception.model);
+        Ok(Loaded {
+            keys,
+            model_dir,
+            path: path.to_owned(),
+            config: self,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    fn parse(text: &str) -> Result<Loaded, ConfigError> {
+        Config::parse(text, Path::new("/cells/a/plyfollow.toml"))
+    }
+
+    #[test]
+    fn an_empty_file_is_the_defaults() {
+        let l = parse("").unwrap();
+        assert_eq!(l.config, Config::default());
+        assert_eq!(l.keys.prefix(), "plyfollow/cell1");
+        assert_eq!(l.model_dir, Path::new("/cells/a/../models/plyfollow-compact"));
+        assert_eq!(l.ur_poll_period(), Duration::from_millis(8));
+    }
+
+    #[test]
+    fn errors_name_the_file_the_key_and_the_problem() {
+        let e = parse("[ur]\npoll_hz = 10.0\n").unwrap_err().to_string();
+        assert!(
+            e.contains("/cells/a/plyfollow.toml") && e.contains("ur.poll_hz") && e.contains("10"),
+            "{e}"
+        );
+        let e = parse("[core.limits]\nlinear_speed = -1.0\n").unwrap_err().to_string();
+        assert!(e.contains("core.limits.linear_speed"), "{e}");
+        let e = parse("[ur]\nadress = \"x:1\"\n").unwrap_err().to_string();
+        assert!(e.contains("adress") && e.contains("plyfollow.toml"), "{e}");
+        let e = parse("[robot]\nseries = \"e\"\n").unwrap_err().to_string();
+        assert!(e.contains("robot"), "{e}");
+        let e = parse("cell = \"a/b\"\n").unwrap_err().to_string();
+        assert!(e.contains("cell"), "{e}");
+        let e = parse("[control]\ncommand_valid_for_ms = 2.0\n").unwrap_err().to_string();
+        assert!(e.contains("control.command_valid_for_ms"), "{e}");
+        let e = parse("[core]\ncontrol_period_us = 0\n").unwrap_err().to_string();
+        assert!(e.contains("core.control_period_us"), "{e}");
+    }
+
+    #[test]
+    fn the_sim_table_is_left_to_the_simulator() {
+        let l = parse("cell = \"sil\"\n[sim]\nseed = 3\n[sim.robot]\nseries = \"e\"\n").unwrap();
+        assert_eq!(l.keys.prefix(), "plyfollow/sil");
+        assert!(l.config.sim.is_some());
+    }
+
+    #[test]
+    fn the_shipped_files_load() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config");
+        for name in ["plyfollow.toml", "sim.toml"] {
+            let l = Config::load(&dir.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
+            assert_eq!(l.config.core.control_period_us.micros, 8_000, "{name}: 125 Hz");
+        }
+    }
+}

@@ -471,7 +471,11 @@ impl Totals {
             for (us, count) in self.histogram.iter().enumerate() {
                 seen += u64::from(*count);
                 if seen >= rank {
-                    p99 = if us == HISTOGRAM_BUCKETS - 1 { self.late_max_us as f64 } else { us as f64 };
+                    p99 = if us == HISTOGRAM_BUCKETS - 1 {
+                        self.late_max_us as f64
+                    } else {
+                        us as f64
+                    };
                     break;
                 }
             }
@@ -902,7 +906,12 @@ pub struct ControlNode {
 
 impl ControlNode {
     /// Starts the node on `session` for the cell `keys`. Call within a tokio runtime.
-    pub async fn start(session: &zenoh::Session, keys: &Keys, params: Params, options: ControlOptions) -> Result<ControlNode, ControlError> {
+    pub async fn start(
+        session: &zenoh::Session,
+        keys: &Keys,
+        params: Params,
+        options: ControlOptions,
+    ) -> Result<ControlNode, ControlError> {
         let (mut lp, ports) = ControlLoop::new(params, &options)?;
         let declare_err = |what: &str| {
             let what = what.to_owned();

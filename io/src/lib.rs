@@ -21,13 +21,13 @@ pub mod zenoh_args;
 pub use zenoh_args::{ZenohArgs, ZenohError, ZenohMode};
 
 pub use clock::Clock;
+pub use control::{ControlError, ControlLoop, ControlNode, ControlOptions, ControlReport, LoopPorts, LoopWindow, TickRecord};
 pub use keys::{KeyError, Keys};
 pub use msg::control::{CommandMode, ControlCounters, ControlStatus, LoopStats, OperatorCommand, TwistCommand};
 pub use msg::depth::{DEPTH_FRAME_ENCODING, DepthFrame, DepthPixels, FrameError};
 pub use msg::estimate::{Estimate, MaskHint, PerceptionCounters, PerceptionStatus, Stats};
 pub use msg::robot::{LinkState, RobotState};
 pub use msg::truth::SimTruth;
-pub use control::{ControlError, ControlLoop, ControlNode, ControlOptions, ControlReport, LoopPorts, LoopWindow, TickRecord};
 pub use perception::{PerceptionError, PerceptionNode, PerceptionOptions};
 pub use ur::{BridgeCounters, BridgeError, BridgeReport, UrBridge, UrBridgeOptions};
 

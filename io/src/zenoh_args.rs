@@ -108,6 +108,22 @@ impl ZenohArgs {
         }
     }
 
+    /// The flags of the `k`-th participant of one process (`k = 0` is the first), given these:
+    /// the embedded default for all when no flag was given; when the first listens in peer mode,
+    /// the others connect to it (and listen on a free loopback port each); otherwise (client
+    /// mode, a configuration file) the same flags for all.
+    pub fn for_participant(&self, k: usize) -> ZenohArgs {
+        if k == 0 || self.is_default() {
+            return self.clone();
+        }
+        if self.zenoh_config.is_none() && self.mode != Some(ZenohMode::Client) && !self.listen.is_empty() {
+            let mut a = ZenohArgs::connect_to(&self.listen[0].replace("0.0.0.0", "127.0.0.1"));
+            a.listen = vec!["tcp/127.0.0.1:0".to_owned()];
+            return a;
+        }
+        self.clone()
+    }
+
     /// Whether no flag was given, so the embedded default applies.
     pub fn is_default(&self) -> bool {
         self.zenoh_config.is_none() && self.mode.is_none() && self.connect.is_empty() && self.listen.is_empty()

@@ -153,7 +153,11 @@ fn run_once_allocates_nothing_while_following_holding_faulting_and_resetting() {
     assert!(at(200).twist[1] > 0.0 && at(200).mode == CommandMode::Follow, "{:?}", at(200));
     assert_eq!(at(500).twist, [0.0; 6], "the estimate timeout ramped the command to zero");
     assert_eq!(at(500).mode, CommandMode::Stop);
-    assert_eq!(r.lp.controller().mode(), Mode::Following, "reset and enable after the operator stop");
+    assert_eq!(
+        r.lp.controller().mode(),
+        Mode::Following,
+        "reset and enable after the operator stop"
+    );
     assert_eq!(r.lp.controller().reference().y, 0.65);
     assert!(r.windows >= 50, "status windows closed: {}", r.windows);
     assert!(r.events >= 8, "mode changes and faults: {}", r.events);

@@ -131,7 +131,7 @@ pub struct ControlStatus {
 /// {"command": "set_reference", "reference": {"x": 0.0, "y": 0.62, "z": 0.0, "ry": 0.0, "rz": 0.0}}
 /// ```
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "command", rename_all = "snake_case", deny_unknown_fields)]
+#[serde(tag = "command", rename_all = "snake_case", try_from = "RawOperator")]
 pub enum OperatorCommand {
     /// Start following (from Disabled).
     Enable,
@@ -146,6 +146,40 @@ pub enum OperatorCommand {
         /// The new rest state (metres, radians).
         reference: Deformation,
     },
+}
+
+/// The flat JSON form, so that unknown fields are refused for every command (serde's
+/// `deny_unknown_fields` does not reach the unit variants of an internally tagged enum).
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawOperator {
+    command: String,
+    #[serde(default)]
+    reference: Option<Deformation>,
+}
+
+impl TryFrom<RawOperator> for OperatorCommand {
+    type Error = String;
+
+    fn try_from(r: RawOperator) -> Result<Self, String> {
+        let no_reference = |c: OperatorCommand| match r.reference {
+            None => Ok(c),
+            Some(_) => Err(format!("`{}` takes no `reference`", r.command)),
+        };
+        match r.command.as_str() {
+            "enable" => no_reference(OperatorCommand::Enable),
+            "disable" => no_reference(OperatorCommand::Disable),
+            "stop" => no_reference(OperatorCommand::Stop),
+            "reset" => no_reference(OperatorCommand::Reset),
+            "set_reference" => r
+                .reference
+                .map(|reference| OperatorCommand::SetReference { reference })
+                .ok_or_else(|| "`set_reference` needs a `reference` {x, y, z, ry, rz}".to_owned()),
+            other => Err(format!(
+                "unknown command {other:?}: expected enable, disable, stop, reset or set_reference"
+            )),
+        }
+    }
 }
 
 impl From<OperatorCommand> for Operator {
@@ -180,6 +214,13 @@ mod tests {
         );
         assert!(serde_json::from_str::<OperatorCommand>(r#"{"command": "go"}"#).is_err());
         assert!(serde_json::from_str::<OperatorCommand>(r#"{"command": "enable", "now": true}"#).is_err());
+        assert!(serde_json::from_str::<OperatorCommand>(r#"{"command": "set_reference"}"#).is_err());
+        assert!(
+            serde_json::from_str::<OperatorCommand>(
+                r#"{"command": "reset", "reference": {"x": 0.0, "y": 0.6, "z": 0.0, "ry": 0.0, "rz": 0.0}}"#
+            )
+            .is_err()
+        );
         let text = serde_json::to_string(&OperatorCommand::Reset).unwrap();
         assert_eq!(text, r#"{"command":"reset"}"#);
     }

@@ -423,6 +423,18 @@ impl UrBridge {
     }
 }
 
+impl UrBridge {
+    /// Ends the bridge at once, **without** a mode-0 block — as if its process had died (for
+    /// tests of the follower's watchdog; use [`UrBridge::stop`] otherwise).
+    pub fn abort(mut self) {
+        // Cancel the task first: the stop signal that `drop` sends afterwards then finds no
+        // task left to write the block.
+        if let Some(task) = self.task.take() {
+            task.abort();
+        }
+    }
+}
+
 impl Drop for UrBridge {
     fn drop(&mut self) {
         if let Some(tx) = self.stop_tx.take() {

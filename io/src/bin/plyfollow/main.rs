@@ -5,12 +5,20 @@
 //! plyfollow estimate --onnx FILE --input-shape 1,1,224,224 --raw INPUT.npy
 //! plyfollow bench estimator --model DIR                member and ensemble latency
 //! plyfollow perception --model DIR                     the perception node on Zenoh
+//! plyfollow run --config FILE [--nodes perception,control,ur]   the nodes of a cell
+//! plyfollow config check FILE                          check a configuration, start nothing
+//! plyfollow monitor [--cell NAME]                      the live state of a cell
+//! plyfollow operator enable|disable|stop|reset|set-reference …
 //! ```
 
 mod bench;
+mod config_cmd;
 mod estimate;
 mod model;
+mod monitor;
+mod operator;
 mod perception;
+mod run;
 
 use clap::{Parser, Subcommand};
 
@@ -31,6 +39,15 @@ enum Command {
     Bench(bench::Bench),
     /// Runs the perception node: camera/depth in, perception/estimate and perception/status out.
     Perception(perception::Args),
+    /// Runs the nodes of a cell (all by default), each its own Zenoh participant, until Ctrl-C or SIGTERM.
+    Run(run::Args),
+    /// Configuration files.
+    #[command(subcommand)]
+    Config(config_cmd::ConfigCmd),
+    /// Shows the live state of a cell, refreshing in place (works remotely: -m client -e tcp/HOST:7447).
+    Monitor(monitor::Args),
+    /// Sends an operator command to the control node.
+    Operator(operator::Args),
 }
 
 fn main() -> std::process::ExitCode {
@@ -45,6 +62,10 @@ fn main() -> std::process::ExitCode {
         Command::Estimate(args) => estimate::run(args),
         Command::Bench(b) => bench::run(b),
         Command::Perception(args) => perception::run(args),
+        Command::Run(args) => run::run(args),
+        Command::Config(c) => config_cmd::run(c),
+        Command::Monitor(args) => monitor::run(args),
+        Command::Operator(args) => operator::run(args),
     };
     match result {
         Ok(code) => code,

@@ -1,0 +1,645 @@
+//! [`SilCell`]: the simulated cell and the real nodes together in one process — the simulator
+//! (`serve`: the emulated UR controller on Modbus TCP, the camera and the truth on Zenoh, the
+//! person), perception (the model, or the [truth stand-in](crate::truth_estimator)), the
+//! control node and the UR bridge, each its own Zenoh participant — with a recorder of
+//! everything on the cell's keys. `plyfollow-sim demo` and the end-to-end tests are built on
+//! it; the nodes meet only through Modbus and Zenoh, as in a real cell.
+
+use std::net::TcpListener;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::Duration;
+
+use plyfollow_core::Deformation;
+use plyfollow_io::clock::wall_us;
+use plyfollow_io::config::{Config, Loaded};
+use plyfollow_io::control::{ControlNode, ControlOptions};
+use plyfollow_io::estimator::Estimator;
+use plyfollow_io::ur::UrBridge;
+use plyfollow_io::{ControlStatus, Estimate, Keys, OperatorCommand, PerceptionNode, RobotState, SimTruth, TwistCommand, ZenohArgs};
+use thiserror::Error;
+use tokio::task::JoinHandle;
+use tracing::{info, warn};
+
+use crate::config::{Resolved, SimConfig};
+use crate::person::Scenario;
+use crate::serve::{ServeError, ServeOptions, ServeReport, serve};
+use crate::truth_estimator::{TruthEstimator, TruthOptions};
+use crate::ur::Fault;
+
+/// What produces `perception/estimate`.
+#[derive(Debug, Clone, PartialEq)]
+pub enum EstimatorChoice {
+    /// The perception node with a model folder (`None`: the configuration's `perception.model`).
+    Model(Option<PathBuf>),
+    /// The truth stand-in (a test stand-in, not a model).
+    Truth(TruthOptions),
+}
+
+/// How to build a cell.
+#[derive(Debug, Clone)]
+pub struct CellOptions {
+    /// The SIL configuration (`config/sim.toml`).
+    pub config: PathBuf,
+    /// The person's scenario (default: the file's `sim.scenario`).
+    pub scenario: Option<String>,
+    /// What estimates.
+    pub estimator: EstimatorChoice,
+    /// Zenoh flags for the first participant; the others join it (`ZenohArgs::for_participant`).
+    pub zenoh: ZenohArgs,
+    /// Use this Modbus address on both sides instead of the file's (`"auto"`: a free loopback
+    /// port).
+    pub modbus: Option<String>,
+    /// The cell name instead of the file's (tests run cells side by side).
+    pub cell: Option<String>,
+    /// Render depth frames (default: only when a model estimates).
+    pub render: Option<bool>,
+    /// Edits of the configuration after loading (tests).
+    pub edit: Option<fn(&mut Config, &mut SimConfig)>,
+}
+
+impl CellOptions {
+    /// A cell from `config`, the truth stand-in, a free Modbus port, the embedded Zenoh default.
+    pub fn new(config: impl Into<PathBuf>) -> CellOptions {
+        CellOptions {
+            config: config.into(),
+            scenario: None,
+            estimator: EstimatorChoice::Truth(TruthOptions::default()),
+            zenoh: ZenohArgs::default(),
+            modbus: Some("auto".to_owned()),
+            cell: None,
+            render: None,
+            edit: None,
+        }
+    }
+}
+
+/// Why a cell failed.
+#[derive(Debug, Error)]
+pub enum CellError {
+    /// The configuration is unusable.
+    #[error("{0}")]
+    SimConfig(#[from] crate::config::ConfigError),
+    /// plyfollow's tables of the configuration are unusable.
+    #[error("{0}")]
+    Config(#[from] plyfollow_io::config::ConfigError),
+    /// The scenario could not be loaded.
+    #[error("{0}")]
+    Scenario(#[from] crate::person::ScenarioError),
+    /// The model could not be loaded.
+    #[error("loading the model {dir}: {reason}")]
+    Model {
+        /// The folder.
+        dir: PathBuf,
+        /// Why.
+        reason: String,
+    },
+    /// A node failed to start.
+    #[error("starting {node}: {reason}")]
+    Node {
+        /// Which node.
+        node: &'static str,
+        /// Why.
+        reason: String,
+    },
+    /// The simulator stopped with an error.
+    #[error("the simulator: {0}")]
+    Serve(#[from] ServeError),
+    /// A condition was not reached in time.
+    #[error("timed out after {timeout:?} waiting for {what}")]
+    Timeout {
+        /// What was waited for.
+        what: String,
+        /// How long.
+        timeout: Duration,
+    },
+    /// A Zenoh operation failed.
+    #[error("zenoh: {0}")]
+    Zenoh(String),
+}
+
+/// Everything seen on the cell's keys, with times in seconds of scenario time (since the
+/// simulated world started running), by the messages' own stamps.
+#[derive(Debug, Clone, Default)]
+pub struct Record {
+    /// UNIX µs of time 0.
+    pub t0_us: u64,
+    /// `sim/truth`: (exposure time, true deformation).
+    pub truth: Vec<(f64, Deformation)>,
+    /// `sim/truth`: (exposure time, true TCP pose `[x, y, z, rx, ry, rz]` in base).
+    pub tcp: Vec<(f64, [f64; 6])>,
+    /// `perception/estimate`: (capture time, receipt time, estimate).
+    pub estimates: Vec<(f64, f64, Estimate)>,
+    /// `control/command`: (tick time, command).
+    pub commands: Vec<(f64, TwistCommand)>,
+    /// `control/status`: (time, status).
+    pub statuses: Vec<(f64, ControlStatus)>,
+    /// `robot/state`: (poll time, state); the last 2000 only.
+    pub robot: Vec<(f64, RobotState)>,
+    /// Robot states seen in all.
+    pub robot_count: u64,
+    /// Messages that did not parse.
+    pub malformed: u64,
+}
+
+impl Record {
+    fn t(&self, stamp_us: u64) -> f64 {
+        (stamp_us as f64 - self.t0_us as f64) * 1e-6
+    }
+
+    /// The last control status.
+    pub fn last_status(&self) -> Option<&ControlStatus> {
+        self.statuses.last().map(|s| &s.1)
+    }
+
+    /// The last robot state.
+    pub fn last_robot(&self) -> Option<&RobotState> {
+        self.robot.last().map(|s| &s.1)
+    }
+
+    /// The true TCP speed (m/s) over the last `window_s` of `sim/truth`.
+    pub fn tcp_speed(&self, window_s: f64) -> Option<f64> {
+        let (t1, p1) = self.tcp.last()?;
+        let (t0, p0) = self.tcp.iter().rev().find(|s| s.0 <= t1 - window_s)?;
+        let d = ((p1[0] - p0[0]).powi(2) + (p1[1] - p0[1]).powi(2) + (p1[2] - p0[2]).powi(2)).sqrt();
+        Some(d / (t1 - t0))
+    }
+
+    /// The mean true deformation over the last `window_s` of `sim/truth`.
+    pub fn mean_truth(&self, window_s: f64) -> Option<Deformation> {
+        let (t1, _) = self.truth.last()?;
+        let w: Vec<_> = self.truth.iter().filter(|s| s.0 >= t1 - window_s).collect();
+        let n = w.len() as f64;
+        let sum = w.iter().fold([0.0; 5], |mut a, s| {
+            for (a, v) in a.iter_mut().zip(s.1.to_array()) {
+                *a += v;
+            }
+            a
+        });
+        Some(Deformation::from_array(sum.map(|v| v / n)))
+    }
+
+    /// The last true deformation.
+    pub fn last_truth(&self) -> Option<Deformation> {
+        self.truth.last().map(|s| s.1)
+    }
+}
+
+/// A free loopback TCP port (bound and released; another process may take it in between).
+pub fn free_port() -> std::io::Result<u16> {
+    Ok(TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
+}
+
+enum Perception {
+    Model(PerceptionNode),
+    Truth(TruthEstimator),
+}
+
+/// The running cell.
+pub struct SilCell {
+    /// The plyfollow side of the configuration.
+    pub config: Loaded,
+    /// The simulator's side.
+    pub sim: Resolved,
+    /// The cell's keys.
+    pub keys: Keys,
+    /// The scenario's length, seconds.
+    pub scenario_s: f64,
+    record: Arc<Mutex<Record>>,
+    stop_sim: Arc<tokio::sync::Notify>,
+    sim_task: JoinHandle<Result<ServeReport, ServeError>>,
+    perception: Option<Perception>,
+    control: Option<ControlNode>,
+    bridge: Option<UrBridge>,
+    operator: zenoh::Session,
+    sessions: Vec<zenoh::Session>,
+    _subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
+}
+
+fn node_err(node: &'static str) -> impl FnOnce(String) -> CellError {
+    move |reason| CellError::Node { node, reason }
+}
+
+impl SilCell {
+    /// Starts the simulator, then perception, the control node and the bridge, and the recorder.
+    pub async fn start(opts: CellOptions) -> Result<SilCell, CellError> {
+        let text = std::fs::read_to_string(&opts.config).map_err(|source| crate::config::ConfigError::Read {
+            path: opts.config.clone(),
+            source,
+        })?;
+        let sim = SimConfig::parse(&text, &opts.config)?;
+        let loaded = Config::parse(&text, &opts.config)?;
+        let (mut config, mut sim_cfg) = (loaded.config, sim.config);
+        if let Some(cell) = &opts.cell {
+            config.cell = cell.clone();
+        }
+        sim_cfg.cell = config.cell.clone();
+        if let Some(s) = &opts.scenario {
+            sim_cfg.scenario = s.clone();
+        }
+        let modbus = match opts.modbus.as_deref() {
+            Some("auto") => Some(format!("127.0.0.1:{}", free_port().map_err(|e| node_err("modbus")(e.to_string()))?)),
+            Some(a) => Some(a.to_owned()),
+            None => None,
+        };
+        if let Some(a) = &modbus {
+            config.ur.address = a.clone();
+            sim_cfg.robot.listen = a.clone();
+        } else if config.ur.address != sim_cfg.robot.listen {
+            warn!(
+                ur = config.ur.address,
+                sim = sim_cfg.robot.listen,
+                "ur.address and sim.robot.listen differ: the bridge will not reach the simulator"
+            );
+        }
+        sim_cfg.camera.render = opts.render.unwrap_or(matches!(opts.estimator, EstimatorChoice::Model(_)));
+        if let Some(edit) = opts.edit {
+            edit(&mut config, &mut sim_cfg);
+        }
+        let loaded = config.check(&opts.config)?;
+        let sim = sim_cfg.resolve(&opts.config)?;
+        let keys = loaded.keys.clone();
+        let scenario = Scenario::load(&sim.scenarios_dir, &sim.config.scenario)?;
+        let scenario_s = scenario.duration_s();
+        let script = scenario.script()?;
+
+        // The model loads before anything starts, so a bad one stops nothing.
+        let model = match &opts.estimator {
+            EstimatorChoice::Model(dir) => {
+                let dir = dir.clone().unwrap_or_else(|| loaded.model_dir.clone());
+                let est = Estimator::load_dir(&dir).map_err(|e| CellError::Model {
+                    dir: dir.clone(),
+                    reason: plyfollow_io::error_report(&e),
+                })?;
+                Some(est)
+            }
+            EstimatorChoice::Truth(_) => None,
+        };
+
+        let record = Arc::new(Mutex::new(Record::default()));
+        let stop_sim = Arc::new(tokio::sync::Notify::new());
+        let epoch = Arc::new(std::sync::OnceLock::new());
+        let serve_opts = ServeOptions {
+            zenoh: opts.zenoh.for_participant(0),
+            modbus: modbus.clone(),
+            duration: None,
+            stop: Some(stop_sim.clone()),
+            epoch: Some(epoch.clone()),
+        };
+        let sim_task = tokio::spawn(serve(sim.clone(), script, serve_opts));
+        // Scenario time starts when the world runs; the simulator's session listens first, so
+        // the others find it.
+        let waited = tokio::time::Instant::now();
+        let epoch_us = loop {
+            if let Some(e) = epoch.get() {
+                break *e;
+            }
+            if sim_task.is_finished() {
+                return match sim_task.await {
+                    Ok(Err(e)) => Err(e.into()),
+                    _ => Err(node_err("the simulator")("stopped at once".into())),
+                };
+            }
+            if waited.elapsed() > Duration::from_secs(30) {
+                return Err(CellError::Timeout {
+                    what: "the simulated world to start".into(),
+                    timeout: Duration::from_secs(30),
+                });
+            }
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        };
+        record.lock().unwrap_or_else(|p| p.into_inner()).t0_us = epoch_us;
+        tokio::time::sleep(Duration::from_millis(100)).await;
+
+        let mut sessions = Vec::new();
+        let open = async |k: usize| -> Result<zenoh::Session, CellError> {
+            let args = opts.zenoh.for_participant(k);
+            let mut last = String::new();
+            for _ in 0..20 {
+                match args.open().await {
+                    Ok(s) => return Ok(s),
+                    Err(e) => last = e.to_string(),
+                }
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            Err(CellError::Zenoh(last))
+        };
+        let recorder = open(1).await?;
+        let subscribers = start_recorder(&recorder, &keys, record.clone()).await?;
+        sessions.push(recorder);
+
+        let perception_session = open(2).await?;
+        let perception = match (model, &opts.estimator) {
+            (Some(est), _) => {
+                let card = est
+                    .card()
+                    .cloned()
+                    .ok_or_else(|| node_err("perception")("the model has no card".into()))?;
+                let options = loaded.perception_options(card.preprocess.clone());
+                Perception::Model(
+                    PerceptionNode::start(&perception_session, &keys, est, options)
+                        .await
+                        .map_err(|e| node_err("perception")(e.to_string()))?,
+                )
+            }
+            (None, EstimatorChoice::Truth(t)) => {
+                info!("perception: the truth stand-in (the simulator's true state + noise; not a model)");
+                Perception::Truth(
+                    TruthEstimator::start(&perception_session, &keys, *t)
+                        .await
+                        .map_err(|e| node_err("perception")(e.to_string()))?,
+                )
+            }
+            (None, EstimatorChoice::Model(_)) => return Err(node_err("perception")("no model was loaded".into())),
+        };
+        sessions.push(perception_session);
+
+        let control_session = open(3).await?;
+        let control = ControlNode::start(
+            &control_session,
+            &keys,
+            loaded.config.core,
+            ControlOptions {
+                status_period: loaded.control_status_period(),
+                command_valid_for: loaded.command_valid_for(),
+                ..ControlOptions::default()
+            },
+        )
+        .await
+        .map_err(|e| node_err("control")(e.to_string()))?;
+        sessions.push(control_session);
+
+        let ur_session = open(4).await?;
+        let bridge = UrBridge::start(&ur_session, &keys, loaded.bridge_options())
+            .await
+            .map_err(|e| node_err("ur bridge")(e.to_string()))?;
+        sessions.push(ur_session);
+        let operator = open(5).await?;
+
+        Ok(SilCell {
+            config: loaded,
+            sim,
+            keys,
+            scenario_s,
+            record,
+            stop_sim,
+            sim_task,
+            perception: Some(perception),
+            control: Some(control),
+            bridge: Some(bridge),
+            operator,
+            sessions,
+            _subscribers: subscribers,
+        })
+    }
+
+    /// The recording so far.
+    pub fn record(&self) -> MutexGuard<'_, Record> {
+        self.record.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Seconds of scenario time (since the simulated world started running).
+    pub fn now_s(&self) -> f64 {
+        let t0 = self.record().t0_us;
+        (wall_us() as f64 - t0 as f64) * 1e-6
+    }
+
+    /// Sends an operator command on `control/operator`.
+    pub async fn operator(&self, cmd: OperatorCommand) -> Result<(), CellError> {
+        let j = serde_json::to_vec(&cmd).map_err(|e| CellError::Zenoh(e.to_string()))?;
+        self.operator
+            .put(self.keys.control_operator(), j)
+            .encoding("application/json")
+            .await
+            .map_err(|e| CellError::Zenoh(e.to_string()))
+    }
+
+    /// Injects a fault into the simulator now (through `sim/fault`, as an outside tool would).
+    pub async fn inject(&self, fault: Fault, duration_s: Option<f64>) -> Result<(), CellError> {
+        let j = serde_json::json!({ "fault": fault, "duration_s": duration_s });
+        self.operator
+            .put(self.keys.sim_fault(), j.to_string())
+            .await
+            .map_err(|e| CellError::Zenoh(e.to_string()))
+    }
+
+    /// Unlocks a protective stop in the simulator (`sim/unlock`).
+    pub async fn unlock(&self) -> Result<(), CellError> {
+        self.operator
+            .put(self.keys.sim_unlock(), "{}")
+            .await
+            .map_err(|e| CellError::Zenoh(e.to_string()))
+    }
+
+    /// Sends `enable` until the control node leaves Disabled (it refuses while the robot or the
+    /// estimate is not yet fresh).
+    pub async fn enable(&self, timeout: Duration) -> Result<(), CellError> {
+        let until = tokio::time::Instant::now() + timeout;
+        loop {
+            self.operator(OperatorCommand::Enable).await?;
+            tokio::time::sleep(Duration::from_millis(250)).await;
+            if self
+                .record()
+                .last_status()
+                .is_some_and(|s| s.mode == "following" || s.mode == "holding")
+            {
+                return Ok(());
+            }
+            if tokio::time::Instant::now() > until {
+                let status = self.record().last_status().map(|s| s.status.clone());
+                return Err(CellError::Timeout {
+                    what: format!("the control node to follow after enable (last status: {status:?})"),
+                    timeout,
+                });
+            }
+        }
+    }
+
+    /// Waits until `pred` holds for the recording, polling every 20 ms.
+    pub async fn wait_for(&self, what: &str, timeout: Duration, pred: impl Fn(&Record) -> bool) -> Result<(), CellError> {
+        let until = tokio::time::Instant::now() + timeout;
+        loop {
+            if pred(&self.record()) {
+                return Ok(());
+            }
+            if tokio::time::Instant::now() > until {
+                return Err(CellError::Timeout {
+                    what: what.to_owned(),
+                    timeout,
+                });
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+
+    /// Waits until `t_s` seconds since the cell started.
+    pub async fn sleep_until(&self, t_s: f64) {
+        let left = t_s - self.now_s();
+        if left > 0.0 {
+            tokio::time::sleep(Duration::from_secs_f64(left)).await;
+        }
+    }
+
+    /// Stops the control node the way it stops on Ctrl-C (a final zero command).
+    pub async fn stop_control(&mut self) {
+        if let Some(c) = self.control.take() {
+            c.stop();
+        }
+    }
+
+    /// Kills the control node without a word: no final command, its liveliness token goes.
+    pub fn kill_control(&mut self) {
+        drop(self.control.take());
+    }
+
+    /// Kills the UR bridge without a word: no final mode-0 block (the follower's watchdog is
+    /// then what stops the robot).
+    pub fn kill_bridge(&mut self) {
+        if let Some(b) = self.bridge.take() {
+            b.abort();
+        }
+    }
+
+    /// Stops everything in the order a careful operator would: control (zero command), the
+    /// bridge (mode 0), perception, the simulator. Returns the recording and the simulator's
+    /// report.
+    pub async fn shutdown(mut self) -> Result<(Record, ServeReport), CellError> {
+        if let Some(c) = self.control.take() {
+            c.stop();
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        if let Some(b) = self.bridge.take() {
+            b.stop().await;
+        }
+        match self.perception.take() {
+            Some(Perception::Model(p)) => {
+                p.stop();
+            }
+            Some(Perception::Truth(t)) => {
+                t.stop();
+            }
+            None => {}
+        }
+        self.stop_sim.notify_one();
+        let report = match self.sim_task.await {
+            Ok(r) => r?,
+            Err(e) => return Err(node_err("the simulator")(e.to_string())),
+        };
+        for s in self.sessions.drain(..) {
+            let _ = s.close().await;
+        }
+        let _ = self.operator.close().await;
+        let record = self.record.lock().map(|r| r.clone()).unwrap_or_else(|p| p.into_inner().clone());
+        Ok((record, report))
+    }
+}
+
+async fn start_recorder(
+    session: &zenoh::Session,
+    keys: &Keys,
+    record: Arc<Mutex<Record>>,
+) -> Result<Vec<zenoh::pubsub::Subscriber<()>>, CellError> {
+    fn lock(r: &Mutex<Record>) -> MutexGuard<'_, Record> {
+        r.lock().unwrap_or_else(|p| p.into_inner())
+    }
+    let mut subs = Vec::new();
+    let zerr = |e: zenoh::Error| CellError::Zenoh(e.to_string());
+    let r = record.clone();
+    subs.push(
+        session
+            .declare_subscriber(keys.sim_truth())
+            .callback(move |s| {
+                let mut r = lock(&r);
+                match serde_json::from_slice::<SimTruth>(&s.payload().to_bytes()) {
+                    Ok(t) => {
+                        let at = r.t(t.stamp_us);
+                        r.truth.push((at, t.deformation));
+                        r.tcp.push((at, t.tcp_pose));
+                    }
+                    Err(_) => r.malformed += 1,
+                }
+            })
+            .await
+            .map_err(zerr)?,
+    );
+    let r = record.clone();
+    subs.push(
+        session
+            .declare_subscriber(keys.perception_estimate())
+            .callback(move |s| {
+                let now = wall_us();
+                let mut r = lock(&r);
+                match serde_json::from_slice::<Estimate>(&s.payload().to_bytes()) {
+                    Ok(e) => {
+                        let (at, recv) = (r.t(e.captured_stamp_us), r.t(now));
+                        r.estimates.push((at, recv, e));
+                    }
+                    Err(_) => r.malformed += 1,
+                }
+            })
+            .await
+            .map_err(zerr)?,
+    );
+    let r = record.clone();
+    subs.push(
+        session
+            .declare_subscriber(keys.control_command())
+            .callback(move |s| {
+                let mut r = lock(&r);
+                match serde_json::from_slice::<TwistCommand>(&s.payload().to_bytes()) {
+                    Ok(c) => {
+                        let at = r.t(c.stamp_us);
+                        r.commands.push((at, c));
+                    }
+                    Err(_) => r.malformed += 1,
+                }
+            })
+            .await
+            .map_err(zerr)?,
+    );
+    let r = record.clone();
+    subs.push(
+        session
+            .declare_subscriber(keys.control_status())
+            .callback(move |s| {
+                let mut r = lock(&r);
+                match serde_json::from_slice::<ControlStatus>(&s.payload().to_bytes()) {
+                    Ok(c) => {
+                        let at = r.t(c.stamp_us);
+                        r.statuses.push((at, c));
+                    }
+                    Err(_) => r.malformed += 1,
+                }
+            })
+            .await
+            .map_err(zerr)?,
+    );
+    let r = record;
+    subs.push(
+        session
+            .declare_subscriber(keys.robot_state())
+            .callback(move |s| {
+                let mut r = lock(&r);
+                match serde_json::from_slice::<RobotState>(&s.payload().to_bytes()) {
+                    Ok(c) => {
+                        let at = r.t(c.stamp_us);
+                        if r.robot.len() >= 2000 {
+                            r.robot.drain(..1000);
+                        }
+                        r.robot.push((at, c));
+                        r.robot_count += 1;
+                    }
+                    Err(_) => r.malformed += 1,
+                }
+            })
+            .await
+            .map_err(zerr)?,
+    );
+    Ok(subs)
+}
+
+/// The shipped SIL configuration, `config/sim.toml` beside the workspace (for tests and the
+/// demo's default).
+pub fn shipped_config() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/sim.toml")
+}

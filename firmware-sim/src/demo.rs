@@ -1,0 +1,495 @@
+//! `plyfollow-sim demo`: a scenario played against the real nodes ([`SilCell`]), then a summary
+//! and a plot of the run.
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use plotters::prelude::*;
+use plyfollow_core::{Axis, Deformation};
+use plyfollow_io::Stats;
+use serde::Serialize;
+use thiserror::Error;
+
+use crate::cell::Record;
+
+/// Distance of one parameter from the reference over a run (metres or radians).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct AxisDeviation {
+    /// Median of |d − d_ref|.
+    pub median: f64,
+    /// 95th percentile (nearest rank).
+    pub p95: f64,
+    /// Largest.
+    pub max: f64,
+}
+
+/// What a run did.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct Summary {
+    /// The scenario.
+    pub scenario: String,
+    /// What estimated (`model <dir>` or the truth stand-in).
+    pub estimator: String,
+    /// Seconds summarised (from the first `following` status to the end).
+    pub duration_s: f64,
+    /// The true deformation's distance from the reference, per parameter x, y, z, ry, rz.
+    pub deviation: [AxisDeviation; 5],
+    /// Seconds spent in each mode: disabled, following, holding, fault.
+    pub time_disabled_s: f64,
+    /// Following.
+    pub time_following_s: f64,
+    /// Holding.
+    pub time_holding_s: f64,
+    /// Fault.
+    pub time_fault_s: f64,
+    /// Faults seen, in words, in order.
+    pub faults: Vec<String>,
+    /// Share of control statuses with the speed limit active.
+    pub speed_limited_share: f64,
+    /// Share of control statuses with the acceleration limit active.
+    pub accel_limited_share: f64,
+    /// Largest commanded linear and angular speed (m/s, rad/s).
+    pub max_command: [f64; 2],
+    /// Estimates per second.
+    pub estimate_rate_hz: f64,
+    /// Capture → estimate received, ms (the estimator's own latency, plus one Zenoh hop).
+    pub estimate_latency_ms: Stats,
+    /// Capture → the first command computed after the estimate arrived, ms.
+    pub capture_to_command_ms: Stats,
+    /// Control loop: mean tick period, µs.
+    pub loop_period_mean_us: f64,
+    /// Control loop: largest per-window p99 lateness, µs.
+    pub loop_lateness_p99_us: f64,
+    /// Control loop: largest lateness, µs.
+    pub loop_lateness_max_us: f64,
+    /// Control loop: overruns (ticks skipped).
+    pub loop_overruns: u64,
+    /// Commands received.
+    pub commands: u64,
+}
+
+fn deviation(mut v: Vec<f64>) -> AxisDeviation {
+    if v.is_empty() {
+        return AxisDeviation::default();
+    }
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    let rank = |q: f64| v[((q * n as f64).ceil() as usize).clamp(1, n) - 1];
+    AxisDeviation {
+        median: rank(0.5),
+        p95: rank(0.95),
+        max: v[n - 1],
+    }
+}
+
+/// The reference in force at time `t` (statuses carry it).
+fn reference_at(r: &Record, t: f64, fallback: Deformation) -> Deformation {
+    let i = r.statuses.partition_point(|s| s.0 <= t);
+    if i == 0 { fallback } else { r.statuses[i - 1].1.reference }
+}
+
+/// Summarises a recording from `from_s` on.
+pub fn summarise(r: &Record, from_s: f64, scenario: &str, estimator: &str, reference: Deformation) -> Summary {
+    let end = r.truth.last().map(|t| t.0).unwrap_or(from_s);
+    let truth: Vec<_> = r.truth.iter().filter(|t| t.0 >= from_s).collect();
+    let deviation: [AxisDeviation; 5] = core::array::from_fn(|i| {
+        self::deviation(
+            truth
+                .iter()
+                .map(|(t, d)| (d.to_array()[i] - reference_at(r, *t, reference).to_array()[i]).abs())
+                .collect(),
+        )
+    });
+    let mut s = Summary {
+        scenario: scenario.to_owned(),
+        estimator: estimator.to_owned(),
+        duration_s: (end - from_s).max(0.0),
+        deviation,
+        ..Summary::default()
+    };
+    let statuses: Vec<_> = r.statuses.iter().filter(|x| x.0 >= from_s).collect();
+    for w in statuses.windows(2) {
+        let dt = w[1].0 - w[0].0;
+        match w[0].1.mode.as_str() {
+            "following" => s.time_following_s += dt,
+            "holding" => s.time_holding_s += dt,
+            "fault" => s.time_fault_s += dt,
+            _ => s.time_disabled_s += dt,
+        }
+    }
+    for (_, st) in &statuses {
+        if let Some(f) = &st.fault
+            && s.faults.last() != Some(f)
+        {
+            s.faults.push(f.clone());
+        }
+    }
+    let n = statuses.len().max(1) as f64;
+    s.speed_limited_share = statuses.iter().filter(|x| x.1.limits.speed).count() as f64 / n;
+    s.accel_limited_share = statuses.iter().filter(|x| x.1.limits.acceleration).count() as f64 / n;
+    for (_, st) in &statuses {
+        let p = &st.period;
+        s.loop_lateness_p99_us = s.loop_lateness_p99_us.max(p.lateness_p99_us);
+        s.loop_lateness_max_us = s.loop_lateness_max_us.max(p.lateness_max_us);
+        s.loop_overruns = s.loop_overruns.max(p.overruns);
+    }
+    let ticks: u64 = statuses.iter().map(|x| x.1.period.ticks).sum();
+    if ticks > 0 {
+        s.loop_period_mean_us = statuses
+            .iter()
+            .map(|x| x.1.period.period_mean_us * x.1.period.ticks as f64)
+            .sum::<f64>()
+            / ticks as f64;
+    }
+    let commands: Vec<_> = r.commands.iter().filter(|c| c.0 >= from_s).collect();
+    s.commands = commands.len() as u64;
+    for (_, c) in &commands {
+        let t = c.twist;
+        s.max_command[0] = s.max_command[0].max((t[0] * t[0] + t[1] * t[1] + t[2] * t[2]).sqrt());
+        s.max_command[1] = s.max_command[1].max((t[3] * t[3] + t[4] * t[4] + t[5] * t[5]).sqrt());
+    }
+    let est: Vec<_> = r.estimates.iter().filter(|e| e.1 >= from_s).collect();
+    if let (Some(a), Some(b)) = (est.first(), est.last())
+        && b.1 > a.1
+    {
+        s.estimate_rate_hz = (est.len() - 1) as f64 / (b.1 - a.1);
+    }
+    s.estimate_latency_ms = Stats::of(&mut est.iter().map(|e| (e.1 - e.0) * 1e3).collect::<Vec<_>>());
+    let mut c2c = Vec::new();
+    for (capture, recv, _) in &est {
+        let i = r.commands.partition_point(|c| c.0 < *recv);
+        if let Some((t, _)) = r.commands.get(i) {
+            c2c.push((t - capture) * 1e3);
+        }
+    }
+    s.capture_to_command_ms = Stats::of(&mut c2c);
+    s
+}
+
+impl Summary {
+    /// The summary as a text table.
+    pub fn to_text(&self) -> String {
+        let mut o = String::new();
+        let _ = writeln!(
+            o,
+            "scenario {} · estimator: {} · {:.1} s summarised",
+            self.scenario, self.estimator, self.duration_s
+        );
+        let _ = writeln!(o, "true deformation's distance from rest:");
+        let _ = writeln!(o, "  {:<4} {:>9} {:>9} {:>9}", "", "median", "p95", "max");
+        for a in Axis::ALL {
+            let d = self.deviation[a.index()];
+            let (k, unit) = if a.index() < 3 { (1e3, "mm") } else { (1f64.to_degrees(), "°") };
+            let _ = writeln!(
+                o,
+                "  {:<4} {:>7.1}{unit:<2} {:>7.1}{unit:<2} {:>7.1}{unit:<2}",
+                a.name(),
+                d.median * k,
+                d.p95 * k,
+                d.max * k
+            );
+        }
+        let _ = writeln!(
+            o,
+            "modes: following {:.1} s · holding {:.1} s · fault {:.1} s · disabled {:.1} s",
+            self.time_following_s, self.time_holding_s, self.time_fault_s, self.time_disabled_s
+        );
+        if !self.faults.is_empty() {
+            let _ = writeln!(o, "faults: {}", self.faults.join("; "));
+        }
+        let _ = writeln!(
+            o,
+            "limits: speed-limited {:.0} % · acceleration-limited {:.0} % of status samples · largest command {:.3} m/s, {:.3} rad/s",
+            self.speed_limited_share * 100.0,
+            self.accel_limited_share * 100.0,
+            self.max_command[0],
+            self.max_command[1]
+        );
+        let e = &self.estimate_latency_ms;
+        let c = &self.capture_to_command_ms;
+        let _ = writeln!(
+            o,
+            "estimates: {:.1} /s · capture→estimate {:.1} ms median, {:.1} p99 · capture→command {:.1} ms median, {:.1} p99",
+            self.estimate_rate_hz, e.p50, e.p99, c.p50, c.p99
+        );
+        let _ = writeln!(
+            o,
+            "control loop: period {:.0} µs mean · lateness p99 {:.0} µs, max {:.0} µs · {} overruns · {} commands",
+            self.loop_period_mean_us, self.loop_lateness_p99_us, self.loop_lateness_max_us, self.loop_overruns, self.commands
+        );
+        o
+    }
+}
+
+/// Why the plot could not be drawn.
+#[derive(Debug, Error)]
+pub enum PlotError {
+    /// Drawing failed.
+    #[error("drawing the plot: {0}")]
+    Draw(String),
+    /// Writing the PNG failed.
+    #[error("writing {path}: {reason}")]
+    Write {
+        /// The file.
+        path: String,
+        /// Why.
+        reason: String,
+    },
+}
+
+static FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
+
+fn draw_err<E: std::fmt::Display>(e: E) -> PlotError {
+    PlotError::Draw(e.to_string())
+}
+
+/// Draws the run: true vs estimated deformation (translations, rotations) and the commanded
+/// twist, over time, into a PNG.
+pub fn plot(r: &Record, title: &str, reference: Deformation, path: &Path) -> Result<(), PlotError> {
+    // Registering twice is harmless (the map entry is replaced).
+    plotters::style::register_font("sans-serif", FontStyle::Normal, FONT).map_err(|_| PlotError::Draw("the embedded font".into()))?;
+    let (w, h) = (1200u32, 1000u32);
+    let mut buf = vec![0u8; (w * h * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        root.fill(&WHITE).map_err(draw_err)?;
+        let root = root.titled(title, ("sans-serif", 22)).map_err(draw_err)?;
+        let areas = root.split_evenly((3, 1));
+        let t_end = r
+            .truth
+            .last()
+            .map(|t| t.0)
+            .unwrap_or(1.0)
+            .max(r.commands.last().map(|c| c.0).unwrap_or(1.0))
+            .max(1.0);
+        let colours = [RED, BLUE, RGBColor(0, 150, 0), MAGENTA, RGBColor(230, 140, 0)];
+        let panel = |area: &DrawingArea<BitMapBackend, plotters::coord::Shift>,
+                     caption: &str,
+                     ylabel: &str,
+                     series: Vec<(String, Vec<(f64, f64)>, usize, bool)>|
+         -> Result<(), PlotError> {
+            let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+            for (_, pts, _, _) in &series {
+                for &(_, y) in pts {
+                    lo = lo.min(y);
+                    hi = hi.max(y);
+                }
+            }
+            if !lo.is_finite() {
+                (lo, hi) = (-1.0, 1.0);
+            }
+            let pad = ((hi - lo) * 0.08).max(1e-3);
+            let mut chart = ChartBuilder::on(area)
+                .caption(caption, ("sans-serif", 18))
+                .margin(8)
+                .x_label_area_size(32)
+                .y_label_area_size(64)
+                .build_cartesian_2d(0.0..t_end, (lo - pad)..(hi + pad))
+                .map_err(draw_err)?;
+            chart
+                .configure_mesh()
+                .x_desc("time, s")
+                .y_desc(ylabel)
+                .label_style(("sans-serif", 13))
+                .draw()
+                .map_err(draw_err)?;
+            for (name, pts, colour, dashed) in series {
+                let c: RGBAColor = colours[colour % colours.len()].to_rgba();
+                let style = ShapeStyle::from(c).stroke_width(if dashed { 1 } else { 2 });
+                let drawn = if dashed {
+                    chart.draw_series(DashedLineSeries::new(pts, 4, 3, style))
+                } else {
+                    chart.draw_series(LineSeries::new(pts, style))
+                }
+                .map_err(draw_err)?;
+                drawn
+                    .label(name)
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)));
+            }
+            chart
+                .configure_series_labels()
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .label_font(("sans-serif", 13))
+                .position(SeriesLabelPosition::UpperRight)
+                .draw()
+                .map_err(draw_err)?;
+            Ok(())
+        };
+        let truth = |i: usize, k: f64| -> Vec<(f64, f64)> {
+            r.truth
+                .iter()
+                .map(|(t, d)| (*t, (d.to_array()[i] - reference_at(r, *t, reference).to_array()[i]) * k))
+                .collect()
+        };
+        let est = |i: usize, k: f64| -> Vec<(f64, f64)> {
+            r.estimates
+                .iter()
+                .map(|(t, _, e)| (*t, (e.value.to_array()[i] - reference_at(r, *t, reference).to_array()[i]) * k))
+                .collect()
+        };
+        let mut s1 = Vec::new();
+        for (i, n) in ["x", "y", "z"].iter().enumerate() {
+            s1.push((format!("{n} true"), truth(i, 1e3), i, false));
+            s1.push((format!("{n} estimated"), est(i, 1e3), i, true));
+        }
+        panel(
+            &areas[0],
+            "deformation − reference: translation (solid: true, dashed: estimated)",
+            "mm",
+            s1,
+        )?;
+        let mut s2 = Vec::new();
+        for (j, n) in ["ry", "rz"].iter().enumerate() {
+            s2.push((format!("{n} true"), truth(3 + j, 1f64.to_degrees()), 3 + j, false));
+            s2.push((format!("{n} estimated"), est(3 + j, 1f64.to_degrees()), 3 + j, true));
+        }
+        panel(
+            &areas[1],
+            "deformation − reference: rotation (solid: true, dashed: estimated)",
+            "degrees",
+            s2,
+        )?;
+        let mut s3 = Vec::new();
+        for (i, n) in ["vx", "vy", "vz"].iter().enumerate() {
+            s3.push((
+                format!("{n} mm/s"),
+                r.commands.iter().map(|(t, c)| (*t, c.twist[i] * 1e3)).collect(),
+                i,
+                false,
+            ));
+        }
+        for (j, n) in ["wx", "wy", "wz"].iter().enumerate() {
+            s3.push((
+                format!("{n} mrad/s"),
+                r.commands.iter().map(|(t, c)| (*t, c.twist[3 + j] * 1e3)).collect(),
+                3 + (j % 2),
+                true,
+            ));
+        }
+        panel(&areas[2], "commanded twist, base frame", "mm/s · mrad/s", s3)?;
+        root.present().map_err(draw_err)?;
+    }
+    write_rgb_png(path, w, h, &buf)
+}
+
+fn write_rgb_png(path: &Path, w: u32, h: u32, rgb: &[u8]) -> Result<(), PlotError> {
+    let werr = |e: &dyn std::fmt::Display| PlotError::Write {
+        path: path.display().to_string(),
+        reason: e.to_string(),
+    };
+    let file = std::fs::File::create(path).map_err(|e| werr(&e))?;
+    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), w, h);
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(png::BitDepth::Eight);
+    enc.set_compression(png::Compression::Fast);
+    let mut writer = enc.write_header().map_err(|e| werr(&e))?;
+    writer.write_image_data(rgb).map_err(|e| werr(&e))?;
+    writer.finish().map_err(|e| werr(&e))
+}
+
+/// Why the demo failed.
+#[derive(Debug, Error)]
+pub enum DemoError {
+    /// The cell failed.
+    #[error("{0}")]
+    Cell(#[from] crate::cell::CellError),
+    /// The plot failed.
+    #[error("{0}")]
+    Plot(#[from] PlotError),
+    /// The output folder could not be written.
+    #[error("writing {path}: {source}")]
+    Write {
+        /// The file or folder.
+        path: std::path::PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+}
+
+/// Runs the demo: starts the cell, enables the control node, lets the scenario play with a
+/// progress bar, stops everything, prints the summary and writes `demo-<scenario>.png`,
+/// `summary-<scenario>.txt` and `summary-<scenario>.json` into `out`.
+pub async fn run_demo(opts: crate::cell::CellOptions, out: &Path, progress: bool) -> Result<Summary, DemoError> {
+    use crate::cell::{EstimatorChoice, SilCell};
+    std::fs::create_dir_all(out).map_err(|source| DemoError::Write {
+        path: out.to_owned(),
+        source,
+    })?;
+    let estimator = match &opts.estimator {
+        EstimatorChoice::Model(Some(d)) => format!("model {}", d.display()),
+        EstimatorChoice::Model(None) => "model (perception.model)".to_owned(),
+        EstimatorChoice::Truth(t) => format!(
+            "TRUTH STAND-IN (test only: true state + {:.0} ms, σ {:.1} mm / {:.2}°)",
+            t.delay.as_secs_f64() * 1e3,
+            t.noise_m * 1e3,
+            t.noise_rad.to_degrees()
+        ),
+    };
+    let cell = SilCell::start(opts).await?;
+    let scenario = cell.sim.config.scenario.clone();
+    let reference = cell.config.config.core.reference;
+    let end_s = cell.scenario_s + 0.5;
+    let bar = if progress {
+        indicatif::ProgressBar::new((end_s * 10.0) as u64)
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{prefix} [{bar:30}] {pos:>4}/{len} ds  {msg}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    bar.set_prefix(scenario.clone());
+    let enabled = cell.enable(std::time::Duration::from_secs(5)).await;
+    if let Err(e) = &enabled {
+        tracing::warn!(error = %e, "the control node did not start following");
+    }
+    loop {
+        let t = cell.now_s();
+        bar.set_position((t.min(end_s) * 10.0) as u64);
+        {
+            let r = cell.record();
+            let mode = r.last_status().map(|s| format!("{} ({})", s.mode, s.status)).unwrap_or_default();
+            let dev = r
+                .last_truth()
+                .map(|d| {
+                    let e = d.minus(&reference).to_array();
+                    format!(
+                        " · true − ref: {:+.0} {:+.0} {:+.0} mm {:+.1} {:+.1}°",
+                        e[0] * 1e3,
+                        e[1] * 1e3,
+                        e[2] * 1e3,
+                        e[3].to_degrees(),
+                        e[4].to_degrees()
+                    )
+                })
+                .unwrap_or_default();
+            bar.set_message(format!("{mode}{dev}"));
+        }
+        if t >= end_s {
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+    }
+    bar.finish_and_clear();
+    let (record, _report) = cell.shutdown().await?;
+    let from_s = record.statuses.iter().find(|s| s.1.mode == "following").map(|s| s.0).unwrap_or(0.0);
+    let summary = summarise(&record, from_s, &scenario, &estimator, reference);
+    let text = summary.to_text();
+    print!("{text}");
+    let png = out.join(format!("demo-{scenario}.png"));
+    plot(&record, &format!("plyfollow-sim demo · {scenario} · {estimator}"), reference, &png)?;
+    let write = |name: String, bytes: Vec<u8>| {
+        let p = out.join(name);
+        std::fs::write(&p, bytes).map_err(|source| DemoError::Write { path: p, source })
+    };
+    write(format!("summary-{scenario}.txt"), text.into_bytes())?;
+    write(
+        format!("summary-{scenario}.json"),
+        serde_json::to_vec_pretty(&summary).unwrap_or_default(),
+    )?;
+    println!("plot: {}", png.display());
+    enabled?;
+    Ok(summary)
+}

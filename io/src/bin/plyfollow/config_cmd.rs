@@ -1,0 +1,58 @@
+//! `plyfollow config check FILE`: loads and checks a configuration without starting anything.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use plyfollow_io::config::Config;
+
+/// `plyfollow config`.
+#[derive(Debug, clap::Subcommand)]
+pub enum ConfigCmd {
+    /// Check a configuration file: syntax, unknown keys, values, the model folder's presence.
+    Check {
+        /// The file.
+        file: PathBuf,
+    },
+}
+
+pub fn run(cmd: ConfigCmd) -> anyhow::Result<ExitCode> {
+    match cmd {
+        ConfigCmd::Check { file } => {
+            let l = Config::load(&file)?;
+            let c = &l.config;
+            println!("{}: valid", file.display());
+            println!("  cell        {} (keys under {})", c.cell, l.keys.prefix());
+            println!(
+                "  ur          {} · poll {} Hz · follower watchdog {} ms",
+                c.ur.address, c.ur.poll_hz, c.ur.command_timeout_ms
+            );
+            let model = if l.model_dir.join("model.toml").is_file() {
+                "present".to_owned()
+            } else {
+                "MISSING: `plyfollow run` with perception will fail".to_owned()
+            };
+            println!("  perception  model {} ({model})", l.model_dir.display());
+            println!(
+                "  control     {:.1} Hz · commands valid {} ms · status {} Hz",
+                1e6 / c.core.control_period_us.micros as f64,
+                c.control.command_valid_for_ms,
+                c.control.status_hz
+            );
+            let r = c.core.reference;
+            println!(
+                "  core        reference x {:+.3} y {:.3} z {:+.3} m, ry {:+.1}° rz {:+.1}° · limits {} m/s, {} m/s²",
+                r.x,
+                r.y,
+                r.z,
+                r.ry.to_degrees(),
+                r.rz.to_degrees(),
+                c.core.limits.linear_speed,
+                c.core.limits.linear_acceleration
+            );
+            if c.sim.is_some() {
+                println!("  [sim]       present: the simulator's tables (checked by plyfollow-sim, not here)");
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+    }
+}

@@ -1,0 +1,348 @@
+//! `plyfollow monitor`: the live state of a cell in the terminal, refreshed in place. Works from
+//! another machine in client mode (`-m client -e tcp/HOST:7447`).
+
+use std::fmt::Write as _;
+use std::io::Write as _;
+use std::process::ExitCode;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use plyfollow_io::clock::wall_us;
+use plyfollow_io::{ControlStatus, Estimate, Keys, PerceptionStatus, RobotState, TwistCommand, ZenohArgs};
+
+/// `plyfollow monitor`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// The cell name (key prefix `plyfollow/<cell>`).
+    #[arg(long, default_value = plyfollow_io::keys::DEFAULT_CELL)]
+    cell: String,
+    /// Print one snapshot after this many seconds and exit (for logs and scripts).
+    #[arg(long, value_name = "SECONDS")]
+    once: Option<f64>,
+    /// Refreshes per second.
+    #[arg(long, default_value_t = 5.0)]
+    rate: f64,
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+}
+
+#[derive(Default)]
+struct View {
+    control: Option<(Instant, ControlStatus)>,
+    robot: Option<(Instant, RobotState)>,
+    robot_count: u64,
+    perception: Option<(Instant, PerceptionStatus)>,
+    estimate: Option<(Instant, Estimate)>,
+    command: Option<(Instant, TwistCommand)>,
+    malformed: u64,
+    alive: Vec<String>,
+}
+
+fn age(t: Instant) -> String {
+    let s = t.elapsed().as_secs_f64();
+    if s < 1.0 {
+        format!("{:.0} ms ago", s * 1e3)
+    } else {
+        format!("{s:.1} s ago")
+    }
+}
+
+fn deform(d: &plyfollow_core::Deformation) -> String {
+    format!(
+        "x {:+.3} y {:+.3} z {:+.3} m  ry {:+.1}° rz {:+.1}°",
+        d.x,
+        d.y,
+        d.z,
+        d.ry.to_degrees(),
+        d.rz.to_degrees()
+    )
+}
+
+fn render(v: &View, keys: &Keys) -> String {
+    let mut o = String::new();
+    let _ = writeln!(o, "plyfollow monitor · {} · {}", keys.prefix(), chrono_like(wall_us()));
+    let nodes = ["perception", "control", "ur", "sim"]
+        .iter()
+        .map(|n| format!("{n} {}", if v.alive.iter().any(|a| a == n) { "up" } else { "--" }))
+        .collect::<Vec<_>>()
+        .join(" · ");
+    let _ = writeln!(o, "nodes       {nodes}");
+    match &v.control {
+        Some((t, s)) => {
+            let _ = writeln!(
+                o,
+                "control     {} · {} ({}) · {}",
+                s.mode.to_uppercase(),
+                s.status,
+                s.status_code,
+                age(*t)
+            );
+            let _ = writeln!(o, "  fault     {}", s.fault.as_deref().unwrap_or("none"));
+            let _ = writeln!(o, "  reference {}", deform(&s.reference));
+            match &s.deformation {
+                Some(d) => {
+                    let _ = writeln!(
+                        o,
+                        "  acting on {} · estimate age {}",
+                        deform(d),
+                        s.estimate_age_ms.map(|a| format!("{a:.0} ms")).unwrap_or_else(|| "-".into())
+                    );
+                }
+                None => {
+                    let _ = writeln!(o, "  acting on (no estimate)");
+                }
+            }
+            let c = s.command;
+            let mut limits = Vec::new();
+            if s.limits.speed {
+                limits.push("speed");
+            }
+            if s.limits.acceleration {
+                limits.push("acceleration");
+            }
+            if s.limits.immediate_stop {
+                limits.push("immediate stop");
+            }
+            let _ = writeln!(
+                o,
+                "  command   v [{:+.3} {:+.3} {:+.3}] m/s  w [{:+.3} {:+.3} {:+.3}] rad/s · limits: {}",
+                c[0],
+                c[1],
+                c[2],
+                c[3],
+                c[4],
+                c[5],
+                if limits.is_empty() { "none".to_owned() } else { limits.join(", ") }
+            );
+            let p = &s.period;
+            let _ = writeln!(
+                o,
+                "  loop      period {:.0} µs mean ({:.0}–{:.0}) · lateness p99 {:.0} µs, max {:.0} µs · overruns {}",
+                p.period_mean_us, p.period_min_us, p.period_max_us, p.lateness_p99_us, p.lateness_max_us, p.overruns
+            );
+            let k = &s.counters;
+            let _ = writeln!(
+                o,
+                "  inputs    estimates {:.1}/s · robot states {:.1}/s · transit {} · malformed {} · overflow {}/{}",
+                s.estimate_rate_hz,
+                s.robot_state_rate_hz,
+                s.estimate_transit_ms.map(|t| format!("{t:.1} ms")).unwrap_or_else(|| "-".into()),
+                k.malformed,
+                k.input_overflow,
+                k.output_overflow
+            );
+        }
+        None => {
+            let _ = writeln!(o, "control     no control/status yet");
+        }
+    }
+    match &v.perception {
+        Some((t, p)) => {
+            let _ = writeln!(
+                o,
+                "perception  {} ({} members) · {:.1}/s · latency {:.0} ms p50, {:.0} p99 · inference {:.1} ms · dropped {} · failed {} · {}",
+                p.model,
+                p.members,
+                p.rate_hz,
+                p.latency_ms.p50,
+                p.latency_ms.p99,
+                p.inference_ms.p50,
+                p.counters.dropped_busy,
+                p.counters.failed,
+                age(*t)
+            );
+            if let Some(e) = &p.last_error {
+                let _ = writeln!(o, "  problem   {e}");
+            }
+        }
+        None => {
+            let _ = writeln!(o, "perception  no perception/status yet");
+        }
+    }
+    if let Some((t, e)) = &v.estimate {
+        let _ = writeln!(o, "estimate    {} · {}", deform(&e.value), age(*t));
+        let _ = writeln!(
+            o,
+            "  spread    x {:.3} y {:.3} z {:.3} m  ry {:.1}° rz {:.1}° · valid {:.0} %",
+            e.spread.x,
+            e.spread.y,
+            e.spread.z,
+            e.spread.ry.to_degrees(),
+            e.spread.rz.to_degrees(),
+            e.valid_fraction * 100.0
+        );
+    }
+    match &v.robot {
+        Some((t, r)) => {
+            let p = r.tcp_pose;
+            let _ = writeln!(
+                o,
+                "robot       link {:?} · mode {} · safety {} · {}{}follower {} · seq {} · {}",
+                r.link,
+                r.robot_mode,
+                r.safety_mode,
+                if r.protective_stop { "PROTECTIVE STOP · " } else { "" },
+                if r.emergency_stop { "EMERGENCY STOP · " } else { "" },
+                match r.follower_status {
+                    0 => "idle",
+                    1 => "following",
+                    2 => "watchdog stop",
+                    3 => "stopped by mode",
+                    _ => "unknown",
+                },
+                r.heartbeat_echo,
+                age(*t)
+            );
+            let _ = writeln!(
+                o,
+                "  tcp       [{:+.4} {:+.4} {:+.4}] m  rotvec [{:+.3} {:+.3} {:+.3}] rad · poll {:.2} ms · {} states",
+                p[0],
+                p[1],
+                p[2],
+                p[3],
+                p[4],
+                p[5],
+                r.poll_us as f64 * 1e-3,
+                v.robot_count
+            );
+            if let Some(e) = &r.last_error {
+                let _ = writeln!(o, "  link      {e}");
+            }
+        }
+        None => {
+            let _ = writeln!(o, "robot       no robot/state yet");
+        }
+    }
+    if let Some((t, c)) = &v.command {
+        let _ = writeln!(
+            o,
+            "command     #{} {:?} valid {} ms · {}",
+            c.seq,
+            c.mode,
+            c.valid_for_us / 1000,
+            age(*t)
+        );
+    }
+    if v.malformed > 0 {
+        let _ = writeln!(o, "malformed   {} messages did not parse", v.malformed);
+    }
+    o
+}
+
+/// `HH:MM:SS UTC` from UNIX µs (no time-zone database needed).
+fn chrono_like(us: u64) -> String {
+    let s = us / 1_000_000;
+    format!("{:02}:{:02}:{:02} UTC", (s / 3600) % 24, (s / 60) % 60, s % 60)
+}
+
+pub fn run(args: Args) -> anyhow::Result<ExitCode> {
+    let keys = Keys::for_cell(&args.cell)?;
+    if !(args.rate.is_finite() && args.rate > 0.0 && args.rate <= 50.0) {
+        anyhow::bail!("--rate {}: must be in (0, 50] refreshes per second", args.rate);
+    }
+    if let Some(s) = args.once
+        && !(s.is_finite() && s >= 0.0)
+    {
+        anyhow::bail!("--once {s}: must be zero or more seconds");
+    }
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    rt.block_on(async move {
+        let session = args.zenoh.open().await?;
+        let view = Arc::new(Mutex::new(View::default()));
+        let mut subs = Vec::new();
+        macro_rules! sub {
+            ($key:expr, $ty:ty, $field:ident) => {{
+                let v = view.clone();
+                subs.push(
+                    session
+                        .declare_subscriber($key)
+                        .callback(move |s| {
+                            let parsed = serde_json::from_slice::<$ty>(&s.payload().to_bytes());
+                            let mut v = v.lock().unwrap_or_else(|p| p.into_inner());
+                            match parsed {
+                                Ok(m) => v.$field = Some((Instant::now(), m)),
+                                Err(_) => v.malformed += 1,
+                            }
+                        })
+                        .await
+                        .map_err(|e| anyhow::anyhow!("zenoh: subscribing: {e}"))?,
+                );
+            }};
+        }
+        sub!(keys.control_status(), ControlStatus, control);
+        sub!(keys.perception_status(), PerceptionStatus, perception);
+        sub!(keys.perception_estimate(), Estimate, estimate);
+        sub!(keys.control_command(), TwistCommand, command);
+        {
+            let v = view.clone();
+            subs.push(
+                session
+                    .declare_subscriber(keys.robot_state())
+                    .callback(move |s| {
+                        let parsed = serde_json::from_slice::<RobotState>(&s.payload().to_bytes());
+                        let mut v = v.lock().unwrap_or_else(|p| p.into_inner());
+                        match parsed {
+                            Ok(m) => {
+                                v.robot = Some((Instant::now(), m));
+                                v.robot_count += 1;
+                            }
+                            Err(_) => v.malformed += 1,
+                        }
+                    })
+                    .await
+                    .map_err(|e| anyhow::anyhow!("zenoh: subscribing: {e}"))?,
+            );
+        }
+        let period = Duration::from_secs_f64(1.0 / args.rate);
+        let start = Instant::now();
+        let mut last_alive = None::<Instant>;
+        let mut lines_drawn = 0usize;
+        let mut stdout = std::io::stdout();
+        loop {
+            if last_alive.is_none_or(|t| t.elapsed() > Duration::from_secs(1)) {
+                last_alive = Some(Instant::now());
+                let prefix = format!("{}/alive/", keys.prefix());
+                let mut alive = Vec::new();
+                if let Ok(replies) = session.liveliness().get(keys.alive("*")).await {
+                    while let Ok(Ok(r)) = tokio::time::timeout(Duration::from_millis(200), replies.recv_async()).await {
+                        if let Ok(s) = r.result() {
+                            alive.push(s.key_expr().as_str().trim_start_matches(&prefix).to_owned());
+                        }
+                    }
+                }
+                view.lock().unwrap_or_else(|p| p.into_inner()).alive = alive;
+            }
+            let text = render(&view.lock().unwrap_or_else(|p| p.into_inner()), &keys);
+            if let Some(s) = args.once {
+                if start.elapsed().as_secs_f64() >= s {
+                    print!("{text}");
+                    break;
+                }
+            } else {
+                // Move up over the previous frame and redraw it, clearing each line.
+                let mut frame = String::new();
+                if lines_drawn > 0 {
+                    let _ = write!(frame, "\x1b[{lines_drawn}A");
+                }
+                for line in text.lines() {
+                    let _ = writeln!(frame, "\x1b[2K{line}");
+                }
+                frame.push_str("\x1b[J");
+                lines_drawn = text.lines().count();
+                let _ = stdout.write_all(frame.as_bytes());
+                let _ = stdout.flush();
+            }
+            tokio::select! {
+                _ = tokio::time::sleep(period) => {}
+                _ = tokio::signal::ctrl_c() => break,
+            }
+        }
+        drop(subs);
+        let _ = session.close().await;
+        Ok(ExitCode::SUCCESS)
+    })
+}

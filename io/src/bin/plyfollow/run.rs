@@ -1,0 +1,167 @@
+//! `plyfollow run --config FILE [--nodes perception,control,ur]`: the chosen nodes in one
+//! process, each its own Zenoh participant; Ctrl-C or SIGTERM stops them, the robot commanded to
+//! zero first.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use anyhow::Context;
+use plyfollow_io::config::Config;
+use plyfollow_io::control::{ControlNode, ControlOptions};
+use plyfollow_io::estimator::Estimator;
+use plyfollow_io::ur::UrBridge;
+use plyfollow_io::{PerceptionNode, ZenohArgs};
+use tracing::info;
+
+/// A node `plyfollow run` can start.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Node {
+    /// camera/depth → perception/estimate.
+    Perception,
+    /// The fixed-rate control core: estimates and robot state → control/command.
+    Control,
+    /// The UR bridge: Modbus TCP ↔ robot/state and control/command.
+    Ur,
+}
+
+/// `plyfollow run`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// The cell's configuration.
+    #[arg(long, default_value = "config/plyfollow.toml")]
+    config: PathBuf,
+    /// The nodes to start (comma-separated; default all).
+    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [Node::Perception, Node::Control, Node::Ur])]
+    nodes: Vec<Node>,
+    /// Stop after this many seconds (default: until Ctrl-C or SIGTERM).
+    #[arg(long, value_name = "SECONDS")]
+    duration: Option<f64>,
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+}
+
+async fn shutdown_signal() -> &'static str {
+    #[cfg(unix)]
+    {
+        let mut term = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(t) => t,
+            Err(_) => {
+                let _ = tokio::signal::ctrl_c().await;
+                return "Ctrl-C";
+            }
+        };
+        tokio::select! {
+            _ = tokio::signal::ctrl_c() => "Ctrl-C",
+            _ = term.recv() => "SIGTERM",
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+        "Ctrl-C"
+    }
+}
+
+pub fn run(args: Args) -> anyhow::Result<ExitCode> {
+    let loaded = Config::load(&args.config)?;
+    let duration = match args.duration {
+        Some(s) if s.is_finite() && s > 0.0 => Some(Duration::from_secs_f64(s)),
+        Some(s) => anyhow::bail!("--duration {s}: must be a positive number of seconds"),
+        None => None,
+    };
+    let want = |n: Node| args.nodes.contains(&n);
+    // The model loads before anything starts, so a bad one stops nothing.
+    let estimator = if want(Node::Perception) {
+        Some(
+            Estimator::load_dir(&loaded.model_dir)
+                .with_context(|| format!("perception.model in {}: {}", args.config.display(), loaded.model_dir.display()))?,
+        )
+    } else {
+        None
+    };
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    rt.block_on(async move {
+        let keys = loaded.keys.clone();
+        let mut sessions = Vec::new();
+        let mut k = 0usize;
+        let mut next_args = || {
+            let a = args.zenoh.for_participant(k);
+            k += 1;
+            a
+        };
+        let perception = match estimator {
+            Some(est) => {
+                let card = est
+                    .card()
+                    .cloned()
+                    .context("the perception node needs a model folder: its card holds the preprocessing")?;
+                let options = loaded.perception_options(card.preprocess.clone());
+                let s = next_args().open().await?;
+                let node = PerceptionNode::start(&s, &keys, est, options).await?;
+                sessions.push(s);
+                info!(model = %loaded.model_dir.display(), "perception node started");
+                Some(node)
+            }
+            None => None,
+        };
+        let control = if want(Node::Control) {
+            let s = next_args().open().await?;
+            let node = ControlNode::start(
+                &s,
+                &keys,
+                loaded.config.core,
+                ControlOptions {
+                    status_period: loaded.control_status_period(),
+                    command_valid_for: loaded.command_valid_for(),
+                    ..ControlOptions::default()
+                },
+            )
+            .await?;
+            sessions.push(s);
+            info!(
+                rate_hz = 1e6 / loaded.config.core.control_period_us.micros as f64,
+                "control node started"
+            );
+            Some(node)
+        } else {
+            None
+        };
+        let bridge = if want(Node::Ur) {
+            let s = next_args().open().await?;
+            let b = UrBridge::start(&s, &keys, loaded.bridge_options()).await?;
+            sessions.push(s);
+            info!(address = loaded.config.ur.address, "UR bridge started");
+            Some(b)
+        } else {
+            None
+        };
+        info!(prefix = keys.prefix(), "plyfollow running; Ctrl-C stops");
+        let why = match duration {
+            Some(d) => tokio::select! {
+                _ = tokio::time::sleep(d) => "--duration elapsed",
+                w = shutdown_signal() => w,
+            },
+            None => shutdown_signal().await,
+        };
+        info!("{why}: stopping (the robot is commanded to zero first)");
+        // Zero first: the control node's final command, then the bridge's mode-0 block.
+        if let Some(c) = control {
+            c.stop();
+        }
+        if let Some(b) = bridge {
+            b.stop().await;
+        }
+        if let Some(p) = perception {
+            p.stop();
+        }
+        for s in sessions {
+            let _ = s.close().await;
+        }
+        Ok(ExitCode::SUCCESS)
+    })
+}

@@ -1,0 +1,241 @@
+//! End to end, in software in the loop: the simulated cell (`plyfollow-sim`'s world with its
+//! emulated UR controller on real Modbus TCP) and the real nodes — perception (the truth
+//! stand-in), the control node, the UR bridge — on real Zenoh over loopback, in real time.
+//! Each test is its own cell (own name, Modbus port and Zenoh port), so they run side by side.
+#![allow(clippy::unwrap_used)]
+
+use std::time::Duration;
+
+use plyfollow_core::Deformation;
+use plyfollow_io::{OperatorCommand, ZenohArgs};
+use plyfollow_sim::cell::{CellOptions, Record, SilCell, free_port, shipped_config};
+use plyfollow_sim::ur::Fault;
+use tokio_modbus::client::Reader;
+
+fn options(cell: &str, scenario: &str) -> CellOptions {
+    let port = free_port().unwrap();
+    CellOptions {
+        scenario: Some(scenario.to_owned()),
+        cell: Some(cell.to_owned()),
+        zenoh: ZenohArgs::listen_on(&format!("tcp/127.0.0.1:{port}")),
+        ..CellOptions::new(shipped_config())
+    }
+}
+
+fn init_logs() {
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
+        .with_test_writer()
+        .try_init();
+}
+
+fn err_of(d: Deformation, reference: Deformation) -> [f64; 5] {
+    d.minus(&reference).to_array()
+}
+
+fn within_rest(d: Deformation, reference: Deformation) -> bool {
+    let e = err_of(d, reference);
+    e[..3].iter().all(|v| v.abs() <= 0.02) && e[3..].iter().all(|v| v.abs() <= 3f64.to_radians())
+}
+
+fn last_tcp(r: &Record) -> [f64; 6] {
+    r.tcp.last().unwrap().1
+}
+
+/// The follower status (register 141) read straight from the emulated controller.
+async fn follower_status(address: &str) -> u16 {
+    let mut ctx = tokio_modbus::client::tcp::connect(address.parse().unwrap()).await.unwrap();
+    ctx.read_holding_registers(141, 1).await.unwrap().unwrap()[0]
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_robot_follows_each_motion_with_the_right_sign_and_the_ply_returns_to_rest() {
+    init_logs();
+    let cell = SilCell::start(options("e2e-follow", "follow_demo")).await.unwrap();
+    let reference = cell.config.config.core.reference;
+    cell.enable(Duration::from_secs(5)).await.unwrap();
+    let start = last_tcp(&cell.record());
+    // follow_demo: step back +0.30 y (2–6 s), sideways +0.20 x (10–13 s), lift +0.10 z
+    // (17–19 s), turn +15° rz (23–25 s), each followed by a 4 s pause.
+    let checks: [(f64, &str, usize, f64); 4] = [
+        (9.8, "step back", 1, 0.30),
+        (16.8, "sideways", 0, 0.20),
+        (22.8, "lift", 2, 0.10),
+        (28.8, "turn", 5, 15f64.to_radians()),
+    ];
+    for (t, what, axis, by) in checks {
+        cell.sleep_until(t).await;
+        let r = cell.record();
+        let d = r.mean_truth(0.5).unwrap();
+        assert!(
+            within_rest(d, reference),
+            "after the {what}: the true deformation {d:?} is not within 2 cm / 3° of the reference {reference:?} (errors {:?})",
+            err_of(d, reference)
+        );
+        let tcp = last_tcp(&r);
+        let moved = tcp[axis] - start[axis];
+        assert!(
+            moved > 0.6 * by && moved < 1.4 * by,
+            "after the {what}: the TCP moved {moved:+.3} along base axis {axis}, the person {by:+.3} (right sign, about as far)"
+        );
+        let s = r.last_status().unwrap();
+        assert!(s.mode == "following", "after the {what}: mode {} ({})", s.mode, s.status);
+    }
+    let (r, report) = cell.shutdown().await.unwrap();
+    assert!(report.steps > 10_000, "the world ran {} cycles", report.steps);
+    assert_eq!(r.malformed, 0);
+    // Every command was within the configured limits (0.25 m/s, 0.5 rad/s).
+    for (_, c) in &r.commands {
+        let v = (c.twist[0].powi(2) + c.twist[1].powi(2) + c.twist[2].powi(2)).sqrt();
+        let w = (c.twist[3].powi(2) + c.twist[4].powi(2) + c.twist[5].powi(2)).sqrt();
+        assert!(v <= 0.25 + 1e-9 && w <= 0.5 + 1e-9, "command {c:?} beyond the limits");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn when_the_control_node_goes_silent_the_bridge_stops_the_robot() {
+    init_logs();
+    let mut cell = SilCell::start(options("e2e-silent", "step_back")).await.unwrap();
+    let address = cell.config.config.ur.address.clone();
+    cell.enable(Duration::from_secs(5)).await.unwrap();
+    // The person walks back from 2 s to 4 s: at 3.5 s the robot is moving.
+    cell.sleep_until(3.5).await;
+    let speed = cell.record().tcp_speed(0.1).unwrap();
+    assert!(speed > 0.03, "the robot should be following the person, moving at {speed} m/s");
+    let silent_at = cell.now_s();
+    cell.kill_control();
+    // At rest within the command's validity (50 ms) + the deceleration (≤ 0.25 m/s at the
+    // follower's 0.5 m/s²: 0.5 s) + the camera's 30 Hz sampling and scheduling margin.
+    let valid_s = cell.config.config.control.command_valid_for_ms * 1e-3;
+    let bound = valid_s + speed / cell.config.config.core.limits.linear_acceleration + 0.35;
+    cell.wait_for("the robot to come to rest", Duration::from_secs(3), |r| {
+        r.tcp.last().is_some_and(|s| s.0 > silent_at + 0.2) && r.tcp_speed(0.1).is_some_and(|v| v < 0.002)
+    })
+    .await
+    .unwrap();
+    let rest_at = {
+        let r = cell.record();
+        // The first instant after which the TCP stayed still.
+        let tcp = &r.tcp;
+        let mut t = tcp.last().unwrap().0;
+        for w in tcp.windows(2).rev() {
+            let d = ((w[1].1[0] - w[0].1[0]).powi(2) + (w[1].1[1] - w[0].1[1]).powi(2)).sqrt();
+            if d > 1e-5 {
+                break;
+            }
+            t = w[0].0;
+        }
+        t
+    };
+    assert!(
+        rest_at - silent_at <= bound,
+        "at rest {:.3} s after the control node went silent; bound {bound:.3} s",
+        rest_at - silent_at
+    );
+    // The bridge wrote mode 0 (follower status 3, "stopped by mode"), not the watchdog (2).
+    assert_eq!(follower_status(&address).await, 3);
+    cell.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn when_the_bridge_dies_the_followers_watchdog_stops_the_robot() {
+    init_logs();
+    let mut cell = SilCell::start(options("e2e-bridge", "step_back")).await.unwrap();
+    let address = cell.config.config.ur.address.clone();
+    cell.enable(Duration::from_secs(5)).await.unwrap();
+    cell.sleep_until(3.5).await;
+    let speed = cell.record().tcp_speed(0.1).unwrap();
+    assert!(speed > 0.03, "the robot should be following the person, moving at {speed} m/s");
+    let died_at = cell.now_s();
+    cell.kill_bridge();
+    let timeout_s = f64::from(cell.config.config.ur.command_timeout_ms) * 1e-3;
+    cell.wait_for("the robot to come to rest", Duration::from_secs(3), |r| {
+        r.tcp.last().is_some_and(|s| s.0 > died_at + 0.2) && r.tcp_speed(0.1).is_some_and(|v| v < 0.002)
+    })
+    .await
+    .unwrap();
+    assert!(cell.now_s() - died_at < timeout_s + 1.0 + 1.0, "the watchdog took too long");
+    // The follower stopped by its watchdog: status 2.
+    assert_eq!(follower_status(&address).await, 2);
+    cell.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_protective_stop_faults_the_core_and_reset_works_only_after_unlock() {
+    init_logs();
+    let cell = SilCell::start(options("e2e-pstop", "stand_still")).await.unwrap();
+    cell.enable(Duration::from_secs(5)).await.unwrap();
+    cell.inject(Fault::ProtectiveStop, None).await.unwrap();
+    cell.wait_for("fault 102 (protective stop)", Duration::from_secs(3), |r| {
+        r.last_status().is_some_and(|s| s.mode == "fault" && s.status_code == 102)
+    })
+    .await
+    .unwrap();
+    let t = cell.now_s();
+    cell.wait_for("zero commands", Duration::from_secs(2), |r| {
+        r.commands.last().is_some_and(|c| c.0 > t && c.1.twist.iter().all(|v| *v == 0.0))
+    })
+    .await
+    .unwrap();
+    // Reset is refused while the robot is still stopped.
+    cell.operator(OperatorCommand::Reset).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let s = cell.record().last_status().cloned().unwrap();
+    assert_eq!(
+        (s.mode.as_str(), s.status_code),
+        ("fault", 102),
+        "reset must be refused before unlock"
+    );
+    cell.unlock().await.unwrap();
+    cell.wait_for("the robot state to show the unlock", Duration::from_secs(3), |r| {
+        r.last_robot().is_some_and(|s| !s.protective_stop)
+    })
+    .await
+    .unwrap();
+    cell.operator(OperatorCommand::Reset).await.unwrap();
+    cell.wait_for("disabled after reset", Duration::from_secs(3), |r| {
+        r.last_status().is_some_and(|s| s.mode == "disabled")
+    })
+    .await
+    .unwrap();
+    cell.enable(Duration::from_secs(5)).await.unwrap();
+    cell.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn set_reference_while_following_moves_the_rest_and_an_operator_stop_latches() {
+    init_logs();
+    let cell = SilCell::start(options("e2e-operator", "stand_still")).await.unwrap();
+    let reference = cell.config.config.core.reference;
+    cell.enable(Duration::from_secs(5)).await.unwrap();
+    let start = last_tcp(&cell.record());
+    // A rest state 6 cm longer: with the person still, the robot backs away (−y) by 6 cm.
+    let new_ref = Deformation::new(reference.x, reference.y + 0.06, reference.z, reference.ry, reference.rz);
+    cell.operator(OperatorCommand::SetReference { reference: new_ref }).await.unwrap();
+    cell.wait_for("the new reference in control/status", Duration::from_secs(2), |r| {
+        r.last_status().is_some_and(|s| (s.reference.y - new_ref.y).abs() < 1e-9)
+    })
+    .await
+    .unwrap();
+    cell.wait_for("the ply at the new rest", Duration::from_secs(6), |r| {
+        r.mean_truth(0.3).is_some_and(|d| within_rest(d, new_ref))
+    })
+    .await
+    .unwrap();
+    let moved = last_tcp(&cell.record())[1] - start[1];
+    assert!(
+        moved < -0.03,
+        "the robot should have moved −y (away from the person), moved {moved:+.3}"
+    );
+    cell.operator(OperatorCommand::Stop).await.unwrap();
+    cell.wait_for("fault 108 (operator stop)", Duration::from_secs(2), |r| {
+        r.last_status().is_some_and(|s| s.mode == "fault" && s.status_code == 108)
+    })
+    .await
+    .unwrap();
+    // Enable alone does not clear it.
+    cell.operator(OperatorCommand::Enable).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(400)).await;
+    assert_eq!(cell.record().last_status().unwrap().status_code, 108);
+    cell.shutdown().await.unwrap();
+}
