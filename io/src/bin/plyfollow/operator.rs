@@ -71,7 +71,8 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     if !(args.wait.is_finite() && args.wait >= 0.0) {
         anyhow::bail!("--wait {}: must be zero or more seconds", args.wait);
     }
-    let rt = tokio::runtime::Builder::new_current_thread()
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
         .enable_all()
         .build()
         .context("starting the async runtime")?;
@@ -113,13 +114,11 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             if st.stamp_us < sent_us + 20_000 {
                 continue;
             }
-            println!(
-                "control: {} · {} ({}){}",
-                st.mode,
-                st.status,
-                st.status_code,
-                st.fault.map(|f| format!(" · fault: {f}")).unwrap_or_default()
-            );
+            let fault = match &st.fault {
+                Some(f) if !st.status.contains(f.as_str()) => format!(" · fault: {f}"),
+                _ => String::new(),
+            };
+            println!("control: {} · {} ({}){fault}", st.mode, st.status, st.status_code);
             break;
         }
         let _ = session.close().await;
