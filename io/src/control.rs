@@ -31,10 +31,15 @@
 //! - **Overruns.** A tick that starts more than a whole period after its deadline counts the
 //!   deadlines it missed as overruns and skips ahead to the latest due deadline, instead of
 //!   bursting ticks to catch up.
-//! - **Sleeping.** `std::thread::sleep` until [`ControlOptions::spin`] before the deadline, then
-//!   `yield_now` until it. On the 2-core development machine a 200 µs margin cut the lateness
-//!   (p99, max) measured by `bench/control-loop.sh` compared with plain sleeping, for about
-//!   2.5 % of one core; see BENCHMARKS.md for the numbers. Set it to zero to only sleep.
+//! - **Sleeping.** `std::thread::sleep` until the deadline by default. [`ControlOptions::spin`]
+//!   makes the loop sleep until that long before the deadline and then `yield_now` until it.
+//!   Measured with `bench/control-loop.sh` (release, 2-core shared machine, 15–20 s runs):
+//!   sleeping only gave a lateness mean of about 90–105 µs (the kernel's 50 µs timer slack plus
+//!   the wake-up), p99 140–400 µs, max 0.4–2.5 ms, no overruns; a 200 µs spin cut the mean to
+//!   15–70 µs but made the tail worse (p99 0.75–10 ms, max up to 29 ms, overruns), because a
+//!   spinning thread uses up its scheduler share and is then preempted by Zenoh's and the
+//!   publisher's threads. So the default is zero (only sleep); a real-time kernel with a pinned
+//!   core may favour a margin.
 //! - **Robot state.** A message whose `link` is not `connected` is never handed to the core
 //!   (counted in `robot_states_link_down`), so the core's robot-state watchdog faults
 //!   (`RobotStateTimeout`, code 105). `running` is UR robot mode 7; the follower program's status
@@ -89,8 +94,8 @@ pub struct ControlOptions {
     pub output_capacity: usize,
     /// Capacity of the core-event queue out of the loop.
     pub event_capacity: usize,
-    /// The loop sleeps until this long before each deadline, then yields until it (zero: only
-    /// sleep).
+    /// The loop sleeps until this long before each deadline, then yields until it (default zero:
+    /// only sleep; see the module docs for the measurement).
     pub spin: StdDuration,
 }
 
@@ -104,7 +109,7 @@ impl Default for ControlOptions {
             operator_capacity: 16,
             output_capacity: 64,
             event_capacity: 128,
-            spin: StdDuration::from_micros(200),
+            spin: StdDuration::ZERO,
         }
     }
 }
@@ -471,7 +476,11 @@ impl Totals {
             for (us, count) in self.histogram.iter().enumerate() {
                 seen += u64::from(*count);
                 if seen >= rank {
-                    p99 = if us == HISTOGRAM_BUCKETS - 1 { self.late_max_us as f64 } else { us as f64 };
+                    p99 = if us == HISTOGRAM_BUCKETS - 1 {
+                        self.late_max_us as f64
+                    } else {
+                        us as f64
+                    };
                     break;
                 }
             }
@@ -902,7 +911,12 @@ pub struct ControlNode {
 
 impl ControlNode {
     /// Starts the node on `session` for the cell `keys`. Call within a tokio runtime.
-    pub async fn start(session: &zenoh::Session, keys: &Keys, params: Params, options: ControlOptions) -> Result<ControlNode, ControlError> {
+    pub async fn start(
+        session: &zenoh::Session,
+        keys: &Keys,
+        params: Params,
+        options: ControlOptions,
+    ) -> Result<ControlNode, ControlError> {
         let (mut lp, ports) = ControlLoop::new(params, &options)?;
         let declare_err = |what: &str| {
             let what = what.to_owned();
@@ -1206,5 +1220,120 @@ impl Publisher {
             Event::ReferenceRefused { axis, .. } => warn!("control: reference refused: outside the envelope on {axis}"),
         }
         debug!("control: event {e:?}");
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    fn robot_msg(link: LinkState, robot_mode: u16) -> RobotStateMsg {
+        RobotStateMsg {
+            seq: 1,
+            stamp_us: 9_000,
+            link,
+            tcp_pose: [0.1, 0.2, 0.3, 0.0, 0.0, 1.0],
+            joints: [0.0; 6],
+            robot_mode,
+            safety_mode: 1,
+            protective_stop: false,
+            emergency_stop: true,
+            follower_status: 0,
+            heartbeat_echo: 0,
+            poll_us: 0,
+            last_error: None,
+        }
+    }
+
+    #[test]
+    fn robot_states_map_at_the_edge_and_a_down_link_is_not_handed_over() {
+        let now = Instant::from_micros(5_000_000);
+        let s = robot_state_input(&robot_msg(LinkState::Connected, 7), 10_000, now).unwrap();
+        assert_eq!(s.measured, Instant::from_micros(4_999_000));
+        assert_eq!(s.flange.translation, [0.1, 0.2, 0.3]);
+        assert_eq!(s.flange.rotation_vector, [0.0, 0.0, 1.0]);
+        assert!(s.running && s.emergency_stop && !s.protective_stop);
+        assert!(!robot_state_input(&robot_msg(LinkState::Connected, 5), 10_000, now).unwrap().running);
+        assert_eq!(robot_state_input(&robot_msg(LinkState::Reconnecting, 7), 10_000, now), None);
+    }
+
+    #[test]
+    fn status_texts_name_the_cause() {
+        assert_eq!(
+            status_text(StatusCode::Fault(FaultCause::RobotStateTimeout)),
+            "fault: robot state is too old"
+        );
+        assert_eq!(
+            status_text(StatusCode::Holding(HoldReason::LowConfidence(Axis::Ry))),
+            "holding: ensemble spread too large on ry"
+        );
+        assert_eq!(
+            status_text(StatusCode::Fault(FaultCause::EstimateOutsideEnvelope(Axis::Z))),
+            "fault: estimate outside the envelope on z"
+        );
+        for c in [
+            FaultCause::EmergencyStop,
+            FaultCause::ProtectiveStop,
+            FaultCause::RobotNotRunning,
+            FaultCause::RobotStateInvalid,
+            FaultCause::RobotStateTimeout,
+            FaultCause::EstimateNonFinite,
+            FaultCause::EstimateTimeout,
+            FaultCause::OperatorStop,
+            FaultCause::NonFiniteCommand,
+        ] {
+            // The words agree with the core's Display of the cause.
+            assert_eq!(status_text(StatusCode::Fault(c)), format!("fault: {c}"));
+        }
+        assert_eq!(mode_text(Mode::Holding), "holding");
+    }
+
+    #[test]
+    fn window_and_total_statistics_use_nearest_rank() {
+        let mut w = Window::new(Instant::ZERO);
+        let mut t = Totals::new();
+        for late in 1..=100u64 {
+            let period = (late > 1).then_some(8_000 + late);
+            w.record(period, late);
+            t.record(period, late);
+        }
+        let (ws, ts) = (w.stats(3), t.stats(3));
+        assert_eq!(ws, ts);
+        assert_eq!(
+            (ws.ticks, ws.lateness_p99_us, ws.lateness_max_us, ws.overruns),
+            (100, 99.0, 100.0, 3)
+        );
+        assert_eq!((ws.period_min_us, ws.period_max_us), (8_002.0, 8_100.0));
+        assert_eq!(ws.lateness_mean_us, 50.5);
+        let mut empty = Window::new(Instant::ZERO);
+        assert_eq!(empty.stats(0), LoopStats::default());
+        // Beyond the histogram, the p99 is the largest lateness.
+        let mut t = Totals::new();
+        t.record(None, 50_000);
+        assert_eq!(t.stats(0).lateness_p99_us, 50_000.0);
+    }
+
+    #[test]
+    fn an_unpaced_loop_commands_stop_until_enabled() {
+        let (mut lp, ports) = ControlLoop::new(Params::default(), &ControlOptions::default()).unwrap();
+        let c = lp.run_once(Instant::from_secs(2));
+        assert_eq!((c.seq, c.mode, c.twist), (1, CommandMode::Stop, [0.0; 6]));
+        assert_eq!(ports.pop_command(), Some(c));
+        let f = lp.finish(Instant::from_secs(3));
+        assert_eq!((f.seq, f.mode), (2, CommandMode::Stop));
+        assert_eq!(f.stamp_us - c.stamp_us, 1_000_000, "stamps are spaced as the ticks");
+        assert!(ports.is_done());
+        let bad = ControlOptions {
+            input_capacity: 0,
+            ..ControlOptions::default()
+        };
+        assert!(matches!(ControlLoop::new(Params::default(), &bad), Err(ControlError::Options(_))));
+        let mut p = Params::default();
+        p.limits.linear_speed = -1.0;
+        assert!(matches!(
+            ControlLoop::new(p, &ControlOptions::default()),
+            Err(ControlError::Params(_))
+        ));
     }
 }

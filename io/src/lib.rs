@@ -18,14 +18,14 @@ pub mod zenoh_args;
 
 pub use zenoh_args::{ZenohArgs, ZenohError, ZenohMode};
 
-pub use keys::{KeyError, Keys};
-pub use msg::depth::{DEPTH_FRAME_ENCODING, DepthFrame, DepthPixels, FrameError};
-pub use msg::estimate::{Estimate, MaskHint, PerceptionCounters, PerceptionStatus, Stats};
-pub use msg::control::{CommandMode, ControlCounters, ControlStatus, LoopStats, OperatorCommand, TwistCommand};
-pub use msg::robot::{LinkState, RobotState};
-pub use msg::truth::SimTruth;
 pub use clock::Clock;
 pub use control::{ControlError, ControlLoop, ControlNode, ControlOptions, ControlReport, LoopPorts, LoopWindow, TickRecord};
+pub use keys::{KeyError, Keys};
+pub use msg::control::{CommandMode, ControlCounters, ControlStatus, LoopStats, OperatorCommand, TwistCommand};
+pub use msg::depth::{DEPTH_FRAME_ENCODING, DepthFrame, DepthPixels, FrameError};
+pub use msg::estimate::{Estimate, MaskHint, PerceptionCounters, PerceptionStatus, Stats};
+pub use msg::robot::{LinkState, RobotState};
+pub use msg::truth::SimTruth;
 pub use perception::{PerceptionError, PerceptionNode, PerceptionOptions};
 
 /// An error and its causes on one line, `outer: cause: …`, leaving out a cause whose text the

@@ -88,7 +88,7 @@ impl Rig {
         self.now = T0 + Duration::from_micros(k * 8_000);
         let now = self.now;
         self.ports.push_robot_state(now, robot(now - Duration::from_micros(1_000)));
-        if with_estimates && k % 4 == 0 {
+        if with_estimates && k.is_multiple_of(4) {
             self.ports.push_estimate(now, estimate(now - Duration::from_millis(30)));
         }
         self.lp.run_once(now);
@@ -153,7 +153,11 @@ fn run_once_allocates_nothing_while_following_holding_faulting_and_resetting() {
     assert!(at(200).twist[1] > 0.0 && at(200).mode == CommandMode::Follow, "{:?}", at(200));
     assert_eq!(at(500).twist, [0.0; 6], "the estimate timeout ramped the command to zero");
     assert_eq!(at(500).mode, CommandMode::Stop);
-    assert_eq!(r.lp.controller().mode(), Mode::Following, "reset and enable after the operator stop");
+    assert_eq!(
+        r.lp.controller().mode(),
+        Mode::Following,
+        "reset and enable after the operator stop"
+    );
     assert_eq!(r.lp.controller().reference().y, 0.65);
     assert!(r.windows >= 50, "status windows closed: {}", r.windows);
     assert!(r.events >= 8, "mode changes and faults: {}", r.events);
@@ -165,9 +169,11 @@ fn run_once_allocates_nothing_while_following_holding_faulting_and_resetting() {
 
 #[test]
 fn the_paced_loop_allocates_nothing_on_its_thread() {
-    let mut params = Params::default();
     // 2 ms ticks: a few hundred of them in about a second.
-    params.control_period_us = Duration::from_micros(2_000);
+    let params = Params {
+        control_period_us: Duration::from_micros(2_000),
+        ..Params::default()
+    };
     let clock = Clock::new();
     let options = ControlOptions {
         status_period: StdDuration::from_millis(50),
@@ -183,7 +189,7 @@ fn the_paced_loop_allocates_nothing_on_its_thread() {
             while feeding.load(Ordering::Relaxed) {
                 let now = clock.now();
                 ports.push_robot_state(now, robot(now));
-                if k % 4 == 0 {
+                if k.is_multiple_of(4) {
                     ports.push_estimate(now, estimate(now - Duration::from_millis(20)));
                 }
                 if k == 20 {

@@ -199,8 +199,7 @@ impl Rig {
     /// (again until it takes) and waits for a +y command.
     async fn enable_and_follow(&self) -> TwistCommand {
         self.wait_for("inputs reaching the core", PATIENCE, |r| {
-            r.last_status()
-                .filter(|s| s.counters.robot_states > 0 && s.counters.estimates > 0)
+            r.last_status().filter(|s| s.counters.robot_states > 0 && s.counters.estimates > 0)
         })
         .await;
         let t = Instant::now();
@@ -277,7 +276,11 @@ async fn follows_plus_y_within_limits_reports_10_hz_status_and_stops_when_estima
     let median = means[means.len() / 2];
     assert!((6_000.0..=16_000.0).contains(&median), "median period {median} us: {means:?}");
     let s = window.last().unwrap();
-    assert!(s.period.ticks > 0 && s.period.period_min_us <= s.period.period_max_us, "{:?}", s.period);
+    assert!(
+        s.period.ticks > 0 && s.period.period_min_us <= s.period.period_max_us,
+        "{:?}",
+        s.period
+    );
     assert_eq!(s.mode, "following");
     assert!(s.status_code <= 3, "{}: {}", s.status_code, s.status);
     assert!(s.estimate_transit_ms.unwrap() >= 30.0, "{s:?}");
@@ -299,14 +302,17 @@ async fn follows_plus_y_within_limits_reports_10_hz_status_and_stops_when_estima
     r.feed.estimates.store(false, Ordering::Relaxed);
     let stopped_at = Instant::now();
     let w = r.params.watchdog;
-    let bound = Duration::from_micros(w.fault_after_us.micros) + Duration::from_secs_f64(r.params.limits.stop_time_s()) + Duration::from_secs(5);
+    let bound =
+        Duration::from_micros(w.fault_after_us.micros) + Duration::from_secs_f64(r.params.limits.stop_time_s()) + Duration::from_secs(5);
     r.wait_for("holding or fault with a zero command", bound, |r| {
         r.last_status()
             .filter(|s| (s.mode == "holding" || s.mode == "fault") && s.command == [0.0; 6])
     })
     .await;
     let s = r
-        .wait_for("the estimate timeout fault", bound, |r| r.last_status().filter(|s| s.mode == "fault"))
+        .wait_for("the estimate timeout fault", bound, |r| {
+            r.last_status().filter(|s| s.mode == "fault")
+        })
         .await;
     assert!(stopped_at.elapsed() < bound);
     assert_eq!(s.status_code, 107, "{}", s.status);
@@ -394,7 +400,9 @@ async fn an_operator_stop_faults_108_and_zeroes_the_command() {
     r.enable_and_follow().await;
     r.operator(OperatorCommand::Stop).await;
     let s = r
-        .wait_for("the operator stop fault", PATIENCE, |r| r.last_status().filter(|s| s.mode == "fault"))
+        .wait_for("the operator stop fault", PATIENCE, |r| {
+            r.last_status().filter(|s| s.mode == "fault")
+        })
         .await;
     assert_eq!(s.status_code, 108, "{}", s.status);
     assert_eq!(s.status, "fault: operator stop");

@@ -130,8 +130,11 @@ pub struct ControlStatus {
 /// {"command": "enable"}
 /// {"command": "set_reference", "reference": {"x": 0.0, "y": 0.62, "z": 0.0, "ry": 0.0, "rz": 0.0}}
 /// ```
+///
+/// Unknown fields are refused (read through [`RawOperatorCommand`]: serde's internally tagged
+/// enums ignore `deny_unknown_fields` on unit variants).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "command", rename_all = "snake_case", deny_unknown_fields)]
+#[serde(tag = "command", rename_all = "snake_case", try_from = "RawOperatorCommand")]
 pub enum OperatorCommand {
     /// Start following (from Disabled).
     Enable,
@@ -146,6 +149,50 @@ pub enum OperatorCommand {
         /// The new rest state (metres, radians).
         reference: Deformation,
     },
+}
+
+/// The wire form of an [`OperatorCommand`], as read: a flat struct, so unknown fields are refused
+/// for every command.
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawOperatorCommand {
+    /// Which command.
+    pub command: OperatorKind,
+    /// The new reference (`set_reference` only).
+    #[serde(default)]
+    pub reference: Option<Deformation>,
+}
+
+/// The `command` field of an [`OperatorCommand`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OperatorKind {
+    /// `enable`.
+    Enable,
+    /// `disable`.
+    Disable,
+    /// `stop`.
+    Stop,
+    /// `reset`.
+    Reset,
+    /// `set_reference`.
+    SetReference,
+}
+
+impl TryFrom<RawOperatorCommand> for OperatorCommand {
+    type Error = &'static str;
+
+    fn try_from(raw: RawOperatorCommand) -> Result<Self, Self::Error> {
+        match (raw.command, raw.reference) {
+            (OperatorKind::SetReference, Some(reference)) => Ok(OperatorCommand::SetReference { reference }),
+            (OperatorKind::SetReference, None) => Err("set_reference needs a reference"),
+            (_, Some(_)) => Err("only set_reference takes a reference"),
+            (OperatorKind::Enable, None) => Ok(OperatorCommand::Enable),
+            (OperatorKind::Disable, None) => Ok(OperatorCommand::Disable),
+            (OperatorKind::Stop, None) => Ok(OperatorCommand::Stop),
+            (OperatorKind::Reset, None) => Ok(OperatorCommand::Reset),
+        }
+    }
 }
 
 impl From<OperatorCommand> for Operator {
@@ -169,10 +216,9 @@ mod tests {
     fn operator_commands_read_from_the_documented_json() {
         let c: OperatorCommand = serde_json::from_str(r#"{"command": "enable"}"#).unwrap();
         assert_eq!(c, OperatorCommand::Enable);
-        let c: OperatorCommand = serde_json::from_str(
-            r#"{"command": "set_reference", "reference": {"x": 0.0, "y": 0.62, "z": 0.0, "ry": 0.0, "rz": 0.0}}"#,
-        )
-        .unwrap();
+        let c: OperatorCommand =
+            serde_json::from_str(r#"{"command": "set_reference", "reference": {"x": 0.0, "y": 0.62, "z": 0.0, "ry": 0.0, "rz": 0.0}}"#)
+                .unwrap();
         assert_eq!(
             c,
             OperatorCommand::SetReference {
@@ -181,6 +227,13 @@ mod tests {
         );
         assert!(serde_json::from_str::<OperatorCommand>(r#"{"command": "go"}"#).is_err());
         assert!(serde_json::from_str::<OperatorCommand>(r#"{"command": "enable", "now": true}"#).is_err());
+        assert!(serde_json::from_str::<OperatorCommand>(r#"{"command": "set_reference"}"#).is_err());
+        assert!(
+            serde_json::from_str::<OperatorCommand>(
+                r#"{"command": "stop", "reference": {"x": 0.0, "y": 0.6, "z": 0.0, "ry": 0.0, "rz": 0.0}}"#
+            )
+            .is_err()
+        );
         let text = serde_json::to_string(&OperatorCommand::Reset).unwrap();
         assert_eq!(text, r#"{"command":"reset"}"#);
     }
