@@ -33,13 +33,15 @@
 //!   bursting ticks to catch up.
 //! - **Sleeping.** `std::thread::sleep` until the deadline by default. [`ControlOptions::spin`]
 //!   makes the loop sleep until that long before the deadline and then `yield_now` until it.
-//!   Measured with `bench/control-loop.sh` (release, 2-core shared machine, 15–20 s runs):
-//!   sleeping only gave a lateness mean of about 90–105 µs (the kernel's 50 µs timer slack plus
-//!   the wake-up), p99 140–400 µs, max 0.4–2.5 ms, no overruns; a 200 µs spin cut the mean to
-//!   15–70 µs but made the tail worse (p99 0.75–10 ms, max up to 29 ms, overruns), because a
-//!   spinning thread uses up its scheduler share and is then preempted by Zenoh's and the
-//!   publisher's threads. So the default is zero (only sleep); a real-time kernel with a pinned
-//!   core may favour a margin.
+//!   Measured with `bench/control-loop.sh` (release, the 2-core shared development machine, ten
+//!   10–20 s runs each): sleeping only gave a lateness mean of 90–480 µs and p99 of 0.14–4.7 ms;
+//!   a 200 µs spin gave a mean of 8–210 µs and p99 of 0.07–10 ms. The spin reliably lowers the
+//!   mean, but the tails are set by the machine's load, and two of the spin runs had the worst
+//!   stalls seen (max 22–29 ms, with overruns), when the spinning thread had used up its
+//!   scheduler share. Lateness of a few hundred µs is immaterial to a 125 Hz loop whose commands
+//!   are valid for 50 ms, while a spin takes CPU from the perception node's inference on the same
+//!   cores: the default is zero (only sleep). A pinned core on a real-time kernel may favour a
+//!   margin.
 //! - **Robot state.** A message whose `link` is not `connected` is never handed to the core
 //!   (counted in `robot_states_link_down`), so the core's robot-state watchdog faults
 //!   (`RobotStateTimeout`, code 105). `running` is UR robot mode 7; the follower program's status
