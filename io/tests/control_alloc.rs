@@ -88,7 +88,7 @@ impl Rig {
         self.now = T0 + Duration::from_micros(k * 8_000);
         let now = self.now;
         self.ports.push_robot_state(now, robot(now - Duration::from_micros(1_000)));
-        if with_estimates && k % 4 == 0 {
+        if with_estimates && k.is_multiple_of(4) {
             self.ports.push_estimate(now, estimate(now - Duration::from_millis(30)));
         }
         self.lp.run_once(now);
@@ -169,9 +169,11 @@ fn run_once_allocates_nothing_while_following_holding_faulting_and_resetting() {
 
 #[test]
 fn the_paced_loop_allocates_nothing_on_its_thread() {
-    let mut params = Params::default();
     // 2 ms ticks: a few hundred of them in about a second.
-    params.control_period_us = Duration::from_micros(2_000);
+    let params = Params {
+        control_period_us: Duration::from_micros(2_000),
+        ..Params::default()
+    };
     let clock = Clock::new();
     let options = ControlOptions {
         status_period: StdDuration::from_millis(50),
@@ -187,7 +189,7 @@ fn the_paced_loop_allocates_nothing_on_its_thread() {
             while feeding.load(Ordering::Relaxed) {
                 let now = clock.now();
                 ports.push_robot_state(now, robot(now));
-                if k % 4 == 0 {
+                if k.is_multiple_of(4) {
                     ports.push_estimate(now, estimate(now - Duration::from_millis(20)));
                 }
                 if k == 20 {

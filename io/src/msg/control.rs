@@ -130,8 +130,11 @@ pub struct ControlStatus {
 /// {"command": "enable"}
 /// {"command": "set_reference", "reference": {"x": 0.0, "y": 0.62, "z": 0.0, "ry": 0.0, "rz": 0.0}}
 /// ```
+///
+/// Unknown fields are refused (read through [`RawOperatorCommand`]: serde's internally tagged
+/// enums ignore `deny_unknown_fields` on unit variants).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "command", rename_all = "snake_case", try_from = "RawOperator")]
+#[serde(tag = "command", rename_all = "snake_case", try_from = "RawOperatorCommand")]
 pub enum OperatorCommand {
     /// Start following (from Disabled).
     Enable,
@@ -148,36 +151,46 @@ pub enum OperatorCommand {
     },
 }
 
-/// The flat JSON form, so that unknown fields are refused for every command (serde's
-/// `deny_unknown_fields` does not reach the unit variants of an internally tagged enum).
-#[derive(Deserialize)]
+/// The wire form of an [`OperatorCommand`], as read: a flat struct, so unknown fields are refused
+/// for every command.
+#[derive(Debug, Clone, Copy, Deserialize)]
 #[serde(deny_unknown_fields)]
-struct RawOperator {
-    command: String,
+pub struct RawOperatorCommand {
+    /// Which command.
+    pub command: OperatorKind,
+    /// The new reference (`set_reference` only).
     #[serde(default)]
-    reference: Option<Deformation>,
+    pub reference: Option<Deformation>,
 }
 
-impl TryFrom<RawOperator> for OperatorCommand {
-    type Error = String;
+/// The `command` field of an [`OperatorCommand`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OperatorKind {
+    /// `enable`.
+    Enable,
+    /// `disable`.
+    Disable,
+    /// `stop`.
+    Stop,
+    /// `reset`.
+    Reset,
+    /// `set_reference`.
+    SetReference,
+}
 
-    fn try_from(r: RawOperator) -> Result<Self, String> {
-        let no_reference = |c: OperatorCommand| match r.reference {
-            None => Ok(c),
-            Some(_) => Err(format!("`{}` takes no `reference`", r.command)),
-        };
-        match r.command.as_str() {
-            "enable" => no_reference(OperatorCommand::Enable),
-            "disable" => no_reference(OperatorCommand::Disable),
-            "stop" => no_reference(OperatorCommand::Stop),
-            "reset" => no_reference(OperatorCommand::Reset),
-            "set_reference" => r
-                .reference
-                .map(|reference| OperatorCommand::SetReference { reference })
-                .ok_or_else(|| "`set_reference` needs a `reference` {x, y, z, ry, rz}".to_owned()),
-            other => Err(format!(
-                "unknown command {other:?}: expected enable, disable, stop, reset or set_reference"
-            )),
+impl TryFrom<RawOperatorCommand> for OperatorCommand {
+    type Error = &'static str;
+
+    fn try_from(raw: RawOperatorCommand) -> Result<Self, Self::Error> {
+        match (raw.command, raw.reference) {
+            (OperatorKind::SetReference, Some(reference)) => Ok(OperatorCommand::SetReference { reference }),
+            (OperatorKind::SetReference, None) => Err("set_reference needs a reference"),
+            (_, Some(_)) => Err("only set_reference takes a reference"),
+            (OperatorKind::Enable, None) => Ok(OperatorCommand::Enable),
+            (OperatorKind::Disable, None) => Ok(OperatorCommand::Disable),
+            (OperatorKind::Stop, None) => Ok(OperatorCommand::Stop),
+            (OperatorKind::Reset, None) => Ok(OperatorCommand::Reset),
         }
     }
 }
@@ -217,7 +230,7 @@ mod tests {
         assert!(serde_json::from_str::<OperatorCommand>(r#"{"command": "set_reference"}"#).is_err());
         assert!(
             serde_json::from_str::<OperatorCommand>(
-                r#"{"command": "reset", "reference": {"x": 0.0, "y": 0.6, "z": 0.0, "ry": 0.0, "rz": 0.0}}"#
+                r#"{"command": "stop", "reference": {"x": 0.0, "y": 0.6, "z": 0.0, "ry": 0.0, "rz": 0.0}}"#
             )
             .is_err()
         );
