@@ -239,6 +239,9 @@ pub enum PlotError {
 
 static FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
 
+/// One line of a panel: its legend, its points, its colour index, dashed or not.
+type Series = (String, Vec<(f64, f64)>, usize, bool);
+
 fn draw_err<E: std::fmt::Display>(e: E) -> PlotError {
     PlotError::Draw(e.to_string())
 }
@@ -266,7 +269,7 @@ pub fn plot(r: &Record, title: &str, reference: Deformation, path: &Path) -> Res
         let panel = |area: &DrawingArea<BitMapBackend, plotters::coord::Shift>,
                      caption: &str,
                      ylabel: &str,
-                     series: Vec<(String, Vec<(f64, f64)>, usize, bool)>|
+                     series: Vec<Series>|
          -> Result<(), PlotError> {
             let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
             for (_, pts, _, _) in &series {

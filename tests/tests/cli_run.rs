@@ -38,7 +38,10 @@ async fn plyfollow_run_follows_and_on_sigterm_commands_zero_before_it_exits() {
     let config = dir.join("cell.toml");
     std::fs::write(
         &config,
-        format!("cell = \"cli-run\"\n[ur]\naddress = \"{}\"\n[core]\ndead_band = {{ x = 0.01, y = 0.01, z = 0.01, ry = 0.02, rz = 0.02 }}\n", rig.addr),
+        format!(
+            "cell = \"cli-run\"\n[ur]\naddress = \"{}\"\n[core]\ndead_band = {{ x = 0.01, y = 0.01, z = 0.01, ry = 0.02, rz = 0.02 }}\n",
+            rig.addr
+        ),
     )
     .unwrap();
     let mut child = Command::new(plyfollow_bin())
@@ -103,7 +106,10 @@ async fn plyfollow_run_follows_and_on_sigterm_commands_zero_before_it_exits() {
     std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut stderr).unwrap();
     assert!(code.success(), "exit status {code}; stderr:\n{stderr}");
     assert!(stderr.contains("SIGTERM"), "the log names the signal:\n{stderr}");
-    assert!(stderr.contains("mode 0 written"), "the bridge wrote mode 0 on the way out:\n{stderr}");
+    assert!(
+        stderr.contains("mode 0 written"),
+        "the bridge wrote mode 0 on the way out:\n{stderr}"
+    );
     // The follower holds mode 0 ("stopped by mode"), and the robot comes to rest.
     assert!(
         wait_until(Duration::from_secs(2), || rig.sim(|s| s.tcp_twist().iter().all(|v| v.abs() < 1e-9))).await,
