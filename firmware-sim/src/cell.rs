@@ -487,9 +487,12 @@ impl SilCell {
         }
     }
 
-    /// Kills the control node without a word: no final command, its liveliness token goes.
-    pub fn kill_control(&mut self) {
-        drop(self.control.take());
+    /// The control node keeps running (loop, status, liveliness) but stops publishing commands,
+    /// as if its publisher had hung ([`ControlNode::mute_commands`]).
+    pub fn mute_control(&self) {
+        if let Some(c) = &self.control {
+            c.mute_commands(true);
+        }
     }
 
     /// Kills the UR bridge without a word: no final mode-0 block (the follower's watchdog is

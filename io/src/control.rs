@@ -245,6 +245,9 @@ struct Shared {
     stop: AtomicBool,
     /// Set by the control thread after its final command.
     done: AtomicBool,
+    /// Fault injection: commands are dropped instead of published (see
+    /// [`ControlNode::mute_commands`]).
+    muted: AtomicBool,
     final_seq: AtomicU64,
     last_status: Mutex<Option<ControlStatus>>,
 }
@@ -569,6 +572,7 @@ impl ControlLoop {
             transit_us: AtomicI64::new(NO_TRANSIT),
             stop: AtomicBool::new(false),
             done: AtomicBool::new(false),
+            muted: AtomicBool::new(false),
             final_seq: AtomicU64::new(0),
             last_status: Mutex::new(None),
         });
@@ -1098,6 +1102,13 @@ impl ControlNode {
         }
     }
 
+    /// Fault injection for tests and drills: while muted the node keeps running (loop, status,
+    /// liveliness token) but publishes no commands, as if its publisher had hung. The bridge
+    /// must then stop the robot when the last command's validity runs out.
+    pub fn mute_commands(&self, muted: bool) {
+        self.ports.shared.muted.store(muted, Ordering::Relaxed);
+    }
+
     fn halt(&mut self) {
         self.ports.request_stop();
         if let Some(h) = self.control.take() {
@@ -1156,6 +1167,9 @@ impl Publisher {
 
     fn flush(&mut self) {
         while let Some(cmd) = self.ports.pop_command() {
+            if self.ports.shared.muted.load(Ordering::Relaxed) {
+                continue;
+            }
             match serde_json::to_vec(&cmd) {
                 Ok(json) => {
                     if let Err(e) = self.commands.put(json).wait() {

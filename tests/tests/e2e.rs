@@ -38,6 +38,19 @@ fn within_rest(d: Deformation, reference: Deformation) -> bool {
     e[..3].iter().all(|v| v.abs() <= 0.02) && e[3..].iter().all(|v| v.abs() <= 3f64.to_radians())
 }
 
+/// The first instant after which the true TCP position stayed still (`sim/truth`, 30 Hz).
+fn came_to_rest_at(r: &Record) -> f64 {
+    let mut t = r.tcp.last().unwrap().0;
+    for w in r.tcp.windows(2).rev() {
+        let d = ((w[1].1[0] - w[0].1[0]).powi(2) + (w[1].1[1] - w[0].1[1]).powi(2) + (w[1].1[2] - w[0].1[2]).powi(2)).sqrt();
+        if d > 1e-5 {
+            break;
+        }
+        t = w[0].0;
+    }
+    t
+}
+
 fn last_tcp(r: &Record) -> [f64; 6] {
     r.tcp.last().unwrap().1
 }
@@ -95,15 +108,17 @@ async fn the_robot_follows_each_motion_with_the_right_sign_and_the_ply_returns_t
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn when_the_control_node_goes_silent_the_bridge_stops_the_robot() {
     init_logs();
-    let mut cell = SilCell::start(options("e2e-silent", "step_back")).await.unwrap();
+    let cell = SilCell::start(options("e2e-silent", "step_back")).await.unwrap();
     let address = cell.config.config.ur.address.clone();
     cell.enable(Duration::from_secs(5)).await.unwrap();
     // The person walks back from 2 s to 4 s: at 3.5 s the robot is moving.
     cell.sleep_until(3.5).await;
     let speed = cell.record().tcp_speed(0.1).unwrap();
     assert!(speed > 0.03, "the robot should be following the person, moving at {speed} m/s");
+    // Its commands stop; it stays alive (its liveliness token too), so only the last command's
+    // validity can stop the robot.
     let silent_at = cell.now_s();
-    cell.kill_control();
+    cell.mute_control();
     // At rest within the command's validity (50 ms) + the deceleration (≤ 0.25 m/s at the
     // follower's 0.5 m/s²: 0.5 s) + the camera's 30 Hz sampling and scheduling margin.
     let valid_s = cell.config.config.control.command_valid_for_ms * 1e-3;
@@ -113,20 +128,11 @@ async fn when_the_control_node_goes_silent_the_bridge_stops_the_robot() {
     })
     .await
     .unwrap();
-    let rest_at = {
-        let r = cell.record();
-        // The first instant after which the TCP stayed still.
-        let tcp = &r.tcp;
-        let mut t = tcp.last().unwrap().0;
-        for w in tcp.windows(2).rev() {
-            let d = ((w[1].1[0] - w[0].1[0]).powi(2) + (w[1].1[1] - w[0].1[1]).powi(2)).sqrt();
-            if d > 1e-5 {
-                break;
-            }
-            t = w[0].0;
-        }
-        t
-    };
+    let rest_at = came_to_rest_at(&cell.record());
+    eprintln!(
+        "silent control: moving at {speed:.3} m/s, at rest {:.3} s later (bound {bound:.3} s)",
+        rest_at - silent_at
+    );
     assert!(
         rest_at - silent_at <= bound,
         "at rest {:.3} s after the control node went silent; bound {bound:.3} s",
@@ -134,6 +140,18 @@ async fn when_the_control_node_goes_silent_the_bridge_stops_the_robot() {
     );
     // The bridge wrote mode 0 (follower status 3, "stopped by mode"), not the watchdog (2).
     assert_eq!(follower_status(&address).await, 3);
+    let r = cell.record();
+    let last = r.commands.last().unwrap();
+    assert!(
+        last.0 <= silent_at + 0.02,
+        "no command after the node went silent (last at {:.3} s)",
+        last.0
+    );
+    assert!(
+        last.1.twist.iter().any(|v| *v != 0.0),
+        "the last command was still a motion: only its expiry can have stopped the robot"
+    );
+    drop(r);
     cell.shutdown().await.unwrap();
 }
 
@@ -154,7 +172,15 @@ async fn when_the_bridge_dies_the_followers_watchdog_stops_the_robot() {
     })
     .await
     .unwrap();
-    assert!(cell.now_s() - died_at < timeout_s + 1.0 + 1.0, "the watchdog took too long");
+    let rest_at = came_to_rest_at(&cell.record());
+    // The watchdog fires after command_timeout_ms (100 ms) without a new block, then stopl at
+    // the last block's acceleration (0.5 m/s²).
+    let bound = timeout_s + speed / cell.config.config.core.limits.linear_acceleration + 0.35;
+    eprintln!(
+        "dead bridge: moving at {speed:.3} m/s, at rest {:.3} s later (bound {bound:.3} s)",
+        rest_at - died_at
+    );
+    assert!(rest_at - died_at <= bound, "the watchdog took too long: {:.3} s", rest_at - died_at);
     // The follower stopped by its watchdog: status 2.
     assert_eq!(follower_status(&address).await, 2);
     cell.shutdown().await.unwrap();
