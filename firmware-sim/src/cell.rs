@@ -13,7 +13,7 @@ use std::time::Duration;
 use plyfollow_core::Deformation;
 use plyfollow_io::clock::wall_us;
 use plyfollow_io::config::{Config, Loaded};
-use plyfollow_io::control::{ControlNode, ControlOptions};
+use plyfollow_io::control::ControlNode;
 use plyfollow_io::estimator::Estimator;
 use plyfollow_io::ur::UrBridge;
 use plyfollow_io::{ControlStatus, Estimate, Keys, OperatorCommand, PerceptionNode, RobotState, SimTruth, TwistCommand, ZenohArgs};
@@ -140,6 +140,9 @@ pub struct Record {
     pub robot_count: u64,
     /// Messages that did not parse.
     pub malformed: u64,
+    /// The control loop's timing over the whole run (from the node's stop report; set by
+    /// [`SilCell::shutdown`]).
+    pub control_loop: Option<plyfollow_io::LoopStats>,
 }
 
 impl Record {
@@ -355,18 +358,9 @@ impl SilCell {
         sessions.push(perception_session);
 
         let control_session = open(3).await?;
-        let control = ControlNode::start(
-            &control_session,
-            &keys,
-            loaded.config.core,
-            ControlOptions {
-                status_period: loaded.control_status_period(),
-                command_valid_for: loaded.command_valid_for(),
-                ..ControlOptions::default()
-            },
-        )
-        .await
-        .map_err(|e| node_err("control")(e.to_string()))?;
+        let control = ControlNode::start(&control_session, &keys, loaded.config.core, loaded.control_options())
+            .await
+            .map_err(|e| node_err("control")(e.to_string()))?;
         sessions.push(control_session);
 
         let ur_session = open(4).await?;
@@ -508,7 +502,8 @@ impl SilCell {
     /// report.
     pub async fn shutdown(mut self) -> Result<(Record, ServeReport), CellError> {
         if let Some(c) = self.control.take() {
-            c.stop();
+            let report = c.stop();
+            self.record().control_loop = Some(report.loop_stats);
         }
         tokio::time::sleep(Duration::from_millis(50)).await;
         if let Some(b) = self.bridge.take() {

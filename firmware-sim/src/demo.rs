@@ -1,4 +1,4 @@
-//! `plyfollow-sim demo`: a scenario played against the real nodes ([`SilCell`]), then a summary
+//! `plyfollow-sim demo`: a scenario played against the real nodes ([`SilCell`](crate::cell::SilCell)), then a summary
 //! and a plot of the run.
 
 use std::fmt::Write as _;
@@ -58,7 +58,7 @@ pub struct Summary {
     pub capture_to_command_ms: Stats,
     /// Control loop: mean tick period, µs.
     pub loop_period_mean_us: f64,
-    /// Control loop: largest per-window p99 lateness, µs.
+    /// Control loop: p99 lateness over the whole run (the node's own histogram), µs.
     pub loop_lateness_p99_us: f64,
     /// Control loop: largest lateness, µs.
     pub loop_lateness_max_us: f64,
@@ -132,6 +132,13 @@ pub fn summarise(r: &Record, from_s: f64, scenario: &str, estimator: &str, refer
         s.loop_lateness_p99_us = s.loop_lateness_p99_us.max(p.lateness_p99_us);
         s.loop_lateness_max_us = s.loop_lateness_max_us.max(p.lateness_max_us);
         s.loop_overruns = s.loop_overruns.max(p.overruns);
+    }
+    if let Some(l) = &r.control_loop {
+        // The whole run, from the node's own statistics (10 Hz status windows hold 12 ticks
+        // each: their p99 is their maximum).
+        s.loop_lateness_p99_us = l.lateness_p99_us;
+        s.loop_lateness_max_us = l.lateness_max_us;
+        s.loop_overruns = l.overruns;
     }
     let ticks: u64 = statuses.iter().map(|x| x.1.period.ticks).sum();
     if ticks > 0 {

@@ -129,6 +129,9 @@ pub struct ControlSection {
     /// How long each command stays valid, ms: the bridge stops the robot when no newer command
     /// came by then.
     pub command_valid_for_ms: f64,
+    /// Real-time scheduling for the control thread: `SCHED_FIFO` at this priority (1–99; 0 =
+    /// normal scheduling). Needs `CAP_SYS_NICE` or an `rtprio` limit; refused is logged.
+    pub realtime_priority: u8,
 }
 
 impl Default for ControlSection {
@@ -136,6 +139,7 @@ impl Default for ControlSection {
         ControlSection {
             status_hz: 10.0,
             command_valid_for_ms: 50.0,
+            realtime_priority: 50,
         }
     }
 }
@@ -193,6 +197,17 @@ impl Loaded {
     /// The status period of `[control]`.
     pub fn control_status_period(&self) -> Duration {
         Duration::from_secs_f64(1.0 / self.config.control.status_hz)
+    }
+
+    /// The control node's options from `[control]`.
+    pub fn control_options(&self) -> crate::control::ControlOptions {
+        let r = self.config.control.realtime_priority;
+        crate::control::ControlOptions {
+            status_period: self.control_status_period(),
+            command_valid_for: self.command_valid_for(),
+            realtime_priority: (r > 0).then_some(r),
+            ..crate::control::ControlOptions::default()
+        }
     }
 
     /// How long a command stays valid.
@@ -314,6 +329,12 @@ impl Config {
         let c = &self.control;
         if !(c.status_hz.is_finite() && c.status_hz > 0.0 && c.status_hz <= 1000.0) {
             return Err(invalid("control.status_hz", format!("{} must be in (0, 1000] Hz", c.status_hz)));
+        }
+        if c.realtime_priority > 99 {
+            return Err(invalid(
+                "control.realtime_priority",
+                format!("{} must be in 0..=99 (0: normal scheduling)", c.realtime_priority),
+            ));
         }
         let period_ms = self.core.control_period_us.micros as f64 * 1e-3;
         if !(c.command_valid_for_ms.is_finite() && c.command_valid_for_ms >= period_ms && c.command_valid_for_ms <= 1000.0) {

@@ -99,6 +99,10 @@ pub struct ControlOptions {
     /// The loop sleeps until this long before each deadline, then yields until it (default zero:
     /// only sleep; see the module docs for the measurement).
     pub spin: StdDuration,
+    /// Ask for real-time scheduling (`SCHED_FIFO` at this priority, 1–99) for the control
+    /// thread; refused without the privilege, which is logged (default `None`: normal
+    /// scheduling).
+    pub realtime_priority: Option<u8>,
 }
 
 impl Default for ControlOptions {
@@ -112,6 +116,7 @@ impl Default for ControlOptions {
             output_capacity: 64,
             event_capacity: 128,
             spin: StdDuration::ZERO,
+            realtime_priority: None,
         }
     }
 }
@@ -1051,7 +1056,15 @@ impl ControlNode {
             .spawn(move || publisher.run())
             .map_err(|source| ControlError::Thread { what: "publisher", source })?;
         lp.set_notify(pub_handle.thread().clone());
+        let realtime = options.realtime_priority;
         let control = std::thread::Builder::new().name("plyfollow-control".into()).spawn(move || {
+            // Before the loop: the log line may allocate, the loop may not.
+            if let Some(p) = realtime {
+                match crate::sched::realtime_current_thread(p) {
+                    Ok(()) => info!(priority = p, "control: real-time scheduling (SCHED_FIFO)"),
+                    Err(e) => warn!("control: {e}: the loop runs at normal priority and may be late when the CPUs are busy"),
+                }
+            }
             let stats = lp.run();
             drop(lp);
             stats

@@ -290,6 +290,7 @@ pub struct Estimator {
     members: Vec<Member>,
     workers: Vec<Worker>,
     states: Vec<TypedSimpleState>,
+    background: Arc<std::sync::atomic::AtomicBool>,
 }
 
 fn cores() -> usize {
@@ -529,6 +530,7 @@ impl Estimator {
         };
         let mut states = Vec::with_capacity(members.len());
         let mut workers = Vec::new();
+        let background = Arc::new(std::sync::atomic::AtomicBool::new(false));
         for m in &members {
             states.push(m.plan.spawn().map_err(|e| spawn_err(m, e))?);
         }
@@ -540,13 +542,21 @@ impl Estimator {
                 let name = m.path.display().to_string();
                 let gate = gate.clone();
                 let worker_name = name.clone();
+                let bg = background.clone();
                 let handle = std::thread::Builder::new()
                     .name(format!(
                         "estimator-{}",
                         m.path.file_name().map(|f| f.to_string_lossy()).unwrap_or_default()
                     ))
                     .spawn(move || {
+                        let mut in_background = false;
                         while let Ok(input) = in_rx.recv() {
+                            if !in_background && bg.load(std::sync::atomic::Ordering::Relaxed) {
+                                in_background = true;
+                                if let Err(e) = crate::sched::background_current_thread() {
+                                    tracing::debug!("estimator worker: {e}");
+                                }
+                            }
                             let r = gate.run(|| run_member(&mut state, &input, &worker_name));
                             if out_tx.send(r).is_err() {
                                 break;
@@ -573,8 +583,16 @@ impl Estimator {
             offset,
             members,
             workers,
+            background,
             states,
         })
+    }
+
+    /// Runs the members' workers in the background from their next estimate on
+    /// (`SCHED_BATCH`, lowest nice level: [`crate::sched`]), so a real-time control loop on
+    /// the same machine keeps its deadlines; the perception node asks for it.
+    pub fn run_in_background(&self) {
+        self.background.store(true, std::sync::atomic::Ordering::Relaxed);
     }
 
     /// Sets how many members may run at once (default: all of them); at least 1.

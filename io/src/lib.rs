@@ -15,6 +15,7 @@ pub mod estimator;
 pub mod keys;
 pub mod msg;
 pub mod perception;
+pub mod sched;
 pub mod ur;
 pub mod zenoh_args;
 

@@ -18,7 +18,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use plyfollow_core::{DynamicMask, PreprocessError, PreprocessParams, Preprocessor};
 use thiserror::Error;
-use tracing::{info, warn};
+use tracing::{debug, info, warn};
 use zenoh::Wait;
 use zenoh::bytes::Encoding;
 
@@ -293,6 +293,7 @@ impl PerceptionNode {
             "perception: listening on {}",
             keys.camera_depth()
         );
+        estimator.run_in_background();
         let mut worker = Worker {
             shared: shared.clone(),
             estimator,
@@ -311,7 +312,13 @@ impl PerceptionNode {
         };
         let handle = std::thread::Builder::new()
             .name("perception".into())
-            .spawn(move || worker.run())
+            .spawn(move || {
+                // Inference is background work next to a real-time control loop.
+                if let Err(e) = crate::sched::background_current_thread() {
+                    debug!("perception worker: {e}");
+                }
+                worker.run()
+            })
             .map_err(PerceptionError::Thread)?;
         Ok(PerceptionNode {
             shared,

@@ -140,8 +140,7 @@ async fn when_the_control_node_goes_silent_the_bridge_stops_the_robot() {
     );
     // The bridge wrote mode 0 (follower status 3, "stopped by mode"), not the watchdog (2).
     assert_eq!(follower_status(&address).await, 3);
-    let r = cell.record();
-    let last = r.commands.last().unwrap();
+    let last = *cell.record().commands.last().unwrap();
     assert!(
         last.0 <= silent_at + 0.02,
         "no command after the node went silent (last at {:.3} s)",
@@ -151,7 +150,6 @@ async fn when_the_control_node_goes_silent_the_bridge_stops_the_robot() {
         last.1.twist.iter().any(|v| *v != 0.0),
         "the last command was still a motion: only its expiry can have stopped the robot"
     );
-    drop(r);
     cell.shutdown().await.unwrap();
 }
 

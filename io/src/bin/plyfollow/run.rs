@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use plyfollow_io::config::Config;
-use plyfollow_io::control::{ControlNode, ControlOptions};
+use plyfollow_io::control::ControlNode;
 use plyfollow_io::estimator::Estimator;
 use plyfollow_io::ur::UrBridge;
 use plyfollow_io::{PerceptionNode, ZenohArgs};
@@ -111,17 +111,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         };
         let control = if want(Node::Control) {
             let s = next_args().open().await?;
-            let node = ControlNode::start(
-                &s,
-                &keys,
-                loaded.config.core,
-                ControlOptions {
-                    status_period: loaded.control_status_period(),
-                    command_valid_for: loaded.command_valid_for(),
-                    ..ControlOptions::default()
-                },
-            )
-            .await?;
+            let node = ControlNode::start(&s, &keys, loaded.config.core, loaded.control_options()).await?;
             sessions.push(s);
             info!(
                 rate_hz = 1e6 / loaded.config.core.control_period_us.micros as f64,
