@@ -80,10 +80,14 @@ impl Rig {
     }
 
     async fn send(&mut self, mode: CommandMode, twist: [f64; 6], acceleration: f64, valid: Duration) {
+        self.send_stamped(mode, twist, acceleration, valid, wall_us()).await;
+    }
+
+    async fn send_stamped(&mut self, mode: CommandMode, twist: [f64; 6], acceleration: f64, valid: Duration, stamp_us: u64) {
         self.cmd_seq += 1;
         let c = TwistCommand {
             seq: self.cmd_seq,
-            stamp_us: wall_us(),
+            stamp_us,
             valid_for_us: valid.as_micros() as u64,
             mode,
             twist,
@@ -302,6 +306,43 @@ async fn an_expired_command_writes_mode_0_and_the_robot_comes_to_rest() {
     let seq = b[0];
     tokio::time::sleep(Duration::from_millis(300)).await;
     assert_eq!(rig.block()[0], seq, "no further blocks");
+    bridge.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_command_stamped_in_the_future_is_valid_no_longer_than_its_validity() {
+    let mut rig = Rig::new().await;
+    let options = UrBridgeOptions {
+        command_timeout_ms: 5000,
+        ..rig.options()
+    };
+    let bridge = rig.bridge(options).await;
+    // A control node whose clock runs 10 s ahead: its stamp must not stretch the 30 ms.
+    let validity = Duration::from_millis(30);
+    let sent = Instant::now();
+    rig.send_stamped(
+        CommandMode::Follow,
+        [0.1, 0.0, 0.0, 0.0, 0.0, 0.0],
+        1.0,
+        validity,
+        wall_us() + 10_000_000,
+    )
+    .await;
+    let mut peak = 0.0f64;
+    let came_to_rest = wait_until(LONG, || {
+        let (u, f) = rig.ur.sim(|s| (s.tcp_twist(), s.status().follower));
+        peak = peak.max(u[0]);
+        peak > 0.0 && u == [0.0; 6] && f == FollowerStatus::StoppedByMode
+    })
+    .await;
+    let elapsed = sent.elapsed();
+    assert!(came_to_rest, "{:?}", rig.block());
+    let bound = validity + Duration::from_millis(100) + Duration::from_millis(900);
+    assert!(
+        elapsed < bound,
+        "at rest after {elapsed:?} (bound {bound:?}, the stamp was 10 s ahead)"
+    );
+    assert_eq!(bridge.counters().commands_expired, 1);
     bridge.stop().await;
 }
 

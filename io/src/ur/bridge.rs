@@ -623,7 +623,9 @@ impl Link {
             CommandMode::Follow => (1, twist),
             CommandMode::Stop => (0, [0; 6]),
         };
-        let remaining = Duration::from_micros(expiry_us - now_us);
+        // Never longer than the command's own validity from now: a stamp from the future (a
+        // control node whose clock runs ahead) must not stretch it (DESIGN.md §3).
+        let remaining = Duration::from_micros((expiry_us - now_us).min(c.valid_for_us));
         if self.write_block(mode, twist, accel).await {
             self.shared.count(|k| k.commands_written += 1);
             self.last_accel_raw = accel;
