@@ -244,8 +244,6 @@ pub enum PlotError {
     },
 }
 
-static FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
-
 /// One line of a panel: its legend, its points, its colour index, dashed or not.
 type Series = (String, Vec<(f64, f64)>, usize, bool);
 
@@ -257,7 +255,7 @@ fn draw_err<E: std::fmt::Display>(e: E) -> PlotError {
 /// twist, over time, into a PNG.
 pub fn plot(r: &Record, title: &str, reference: Deformation, path: &Path) -> Result<(), PlotError> {
     // Registering twice is harmless (the map entry is replaced).
-    plotters::style::register_font("sans-serif", FontStyle::Normal, FONT).map_err(|_| PlotError::Draw("the embedded font".into()))?;
+    plyfollow_io::plot::register_font().map_err(PlotError::Draw)?;
     let (w, h) = (1200u32, 1000u32);
     let mut buf = vec![0u8; (w * h * 3) as usize];
     {
@@ -384,18 +382,10 @@ pub fn plot(r: &Record, title: &str, reference: Deformation, path: &Path) -> Res
 }
 
 fn write_rgb_png(path: &Path, w: u32, h: u32, rgb: &[u8]) -> Result<(), PlotError> {
-    let werr = |e: &dyn std::fmt::Display| PlotError::Write {
+    plyfollow_io::plot::write_rgb_png(path, w, h, rgb).map_err(|e| PlotError::Write {
         path: path.display().to_string(),
         reason: e.to_string(),
-    };
-    let file = std::fs::File::create(path).map_err(|e| werr(&e))?;
-    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), w, h);
-    enc.set_color(png::ColorType::Rgb);
-    enc.set_depth(png::BitDepth::Eight);
-    enc.set_compression(png::Compression::Fast);
-    let mut writer = enc.write_header().map_err(|e| werr(&e))?;
-    writer.write_image_data(rgb).map_err(|e| werr(&e))?;
-    writer.finish().map_err(|e| werr(&e))
+    })
 }
 
 /// Why the demo failed.

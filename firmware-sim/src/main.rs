@@ -107,6 +107,13 @@ enum Command {
         /// Worker threads, 0 = one per core (overrides dataset.threads).
         #[arg(long)]
         threads: Option<usize>,
+        /// Draw the person's body behind the frame holding the ply, as the camera sees it in
+        /// the demo (overrides dataset.body_visible).
+        #[arg(long)]
+        body_visible: Option<bool>,
+        /// Seed of the pose sample and the sensor noise (overrides seed).
+        #[arg(long)]
+        seed: Option<u64>,
         /// No progress bar.
         #[arg(long)]
         quiet: bool,
@@ -239,10 +246,18 @@ fn run(cli: Cli) -> Result<()> {
             shots,
             grasps,
             threads,
+            body_visible,
+            seed,
             quiet,
         } => {
             let cfg = load(&config)?;
             let mut file = cfg.config.clone();
+            if let Some(b) = body_visible {
+                file.dataset.body_visible = b;
+            }
+            if let Some(s) = seed {
+                file.seed = s;
+            }
             if let Some(f) = fraction {
                 file.dataset.fraction = f;
             }

@@ -86,3 +86,25 @@ pub fn read(path: impl AsRef<Path>) -> Result<DepthPng, DepthPngError> {
     let data = bytes.chunks_exact(2).map(|b| u16::from_be_bytes([b[0], b[1]])).collect();
     Ok(DepthPng { width, height, data })
 }
+
+/// Writes `width · height` millimetres (row-major, 0 = no reading) as a 16-bit grayscale PNG
+/// (big-endian samples, fast compression).
+pub fn write(path: impl AsRef<Path>, width: u32, height: u32, data: &[u16]) -> Result<(), std::io::Error> {
+    let path = path.as_ref();
+    if data.len() != width as usize * height as usize {
+        return Err(std::io::Error::other(format!(
+            "{}: {} pixels for {width}x{height}",
+            path.display(),
+            data.len()
+        )));
+    }
+    let file = File::create(path)?;
+    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), width, height);
+    enc.set_color(png::ColorType::Grayscale);
+    enc.set_depth(png::BitDepth::Sixteen);
+    enc.set_compression(png::Compression::Fast);
+    let mut w = enc.write_header().map_err(std::io::Error::other)?;
+    let bytes: Vec<u8> = data.iter().flat_map(|d| d.to_be_bytes()).collect();
+    w.write_image_data(&bytes).map_err(std::io::Error::other)?;
+    w.finish().map_err(std::io::Error::other)
+}

@@ -458,6 +458,15 @@ impl Estimator {
         if let Some(v) = card.output.scale.iter().chain(&card.output.offset).find(|v| !v.is_finite()) {
             return Err(value("output.scale/offset", format!("{v} is not finite")));
         }
+        if let Some((i, v)) = card.output.scale.iter().enumerate().find(|(_, v)| **v <= 0.0) {
+            return Err(value(
+                "output.scale",
+                format!(
+                    "{v} for {}: must be > 0 (with it the model could only ever output the offset there; a dataset without range on that axis?)",
+                    ["x", "y", "z", "ry", "rz"][i]
+                ),
+            ));
+        }
         if card.input.dtype != "f32" {
             return Err(value("input.dtype", format!("{:?}: only \"f32\" is supported", card.input.dtype)));
         }

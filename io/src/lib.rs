@@ -10,11 +10,14 @@
 pub mod clock;
 pub mod config;
 pub mod control;
+pub mod dataset;
 pub mod depth_png;
 pub mod estimator;
+pub mod eval;
 pub mod keys;
 pub mod msg;
 pub mod perception;
+pub mod plot;
 pub mod sched;
 pub mod ur;
 pub mod zenoh_args;

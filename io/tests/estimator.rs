@@ -135,6 +135,17 @@ fn every_mismatch_and_broken_file_is_an_error_naming_the_file_and_the_field() {
     );
     let m = Estimator::load_dir(&d).err().unwrap().to_string();
     assert!(m.contains("output.order"), "{m}");
+    // A zero scale (a dataset without range on that axis) would pin the output to its offset.
+    let d = folder(
+        "zero-scale",
+        &card().replace(
+            "scale = [0.105, 0.105, 0.105, 0.349, 0.349]",
+            "scale = [0.105, 0.105, 0.0, 0.349, 0.349]",
+        ),
+        &[("model.onnx", &good)],
+    );
+    let m = Estimator::load_dir(&d).err().unwrap().to_string();
+    assert!(m.contains("output.scale") && m.contains("0 for z"), "{m}");
     let d = folder(
         "card-name",
         &card().replace("name = \"depth\"", "name = \"input\""),

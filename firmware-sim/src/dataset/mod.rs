@@ -14,7 +14,8 @@
 //! folder, units whose part exists are skipped, so an interrupted run resumes without duplicating
 //! or losing frames. When every unit is done, `labels.csv` is assembled from the parts.
 
-pub mod grid;
+use plyfollow_io::dataset::first_difference;
+pub use plyfollow_io::dataset::grid;
 
 use std::collections::BTreeMap;
 use std::fs;
@@ -285,24 +286,6 @@ pub fn manifest(cfg: &Resolved) -> Result<DatasetManifest, DatasetError> {
             floor_z_m: cfg.config.world.floor_z_m,
         },
     })
-}
-
-/// The first key path at which two TOML values differ.
-fn first_difference(a: &toml::Value, b: &toml::Value, path: &str) -> Option<String> {
-    match (a, b) {
-        (toml::Value::Table(x), toml::Value::Table(y)) => {
-            let keys: std::collections::BTreeSet<&String> = x.keys().chain(y.keys()).collect();
-            keys.into_iter().find_map(|k| {
-                let p = if path.is_empty() { k.clone() } else { format!("{path}.{k}") };
-                match (x.get(k), y.get(k)) {
-                    (Some(u), Some(v)) => first_difference(u, v, &p),
-                    _ => Some(p),
-                }
-            })
-        }
-        _ if a == b => None,
-        _ => Some(if path.is_empty() { "(root)".to_owned() } else { path.to_owned() }),
-    }
 }
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DatasetError> {

@@ -6,6 +6,9 @@
 //! plyfollow bench estimator --model DIR                member and ensemble latency
 //! plyfollow perception --model DIR                     the perception node on Zenoh
 //! plyfollow run --config FILE [--nodes perception,control,ur]   the nodes of a cell
+//! plyfollow dataset split DATASET [--fraction F] [--grasps g1,g5]   the paper's split
+//! plyfollow dataset prepare DATASET --preprocess FILE --out DIR     the model inputs as .npy
+//! plyfollow eval --model DIR --prepared DIR [--split FILE]   errors per set: box plots and a table
 //! plyfollow config check FILE                          check a configuration, start nothing
 //! plyfollow monitor [--cell NAME]                      the live state of a cell
 //! plyfollow operator enable|disable|stop|reset|set-reference …
@@ -13,7 +16,9 @@
 
 mod bench;
 mod config_cmd;
+mod dataset;
 mod estimate;
+mod eval;
 mod model;
 mod monitor;
 mod operator;
@@ -48,6 +53,11 @@ enum Command {
     Monitor(monitor::Args),
     /// Sends an operator command to the control node.
     Operator(operator::Args),
+    /// Evaluates a model over the sets of a split: box plots and a table of its errors.
+    Eval(eval::Args),
+    /// Datasets: split, prepare.
+    #[command(subcommand)]
+    Dataset(dataset::DatasetCmd),
 }
 
 fn main() -> std::process::ExitCode {
@@ -66,6 +76,8 @@ fn main() -> std::process::ExitCode {
         Command::Config(c) => config_cmd::run(c),
         Command::Monitor(args) => monitor::run(args),
         Command::Operator(args) => operator::run(args),
+        Command::Dataset(c) => dataset::run(c),
+        Command::Eval(a) => eval::run(a),
     };
     match result {
         Ok(code) => code,

@@ -7,7 +7,17 @@ use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::DatasetError;
+/// A grid setting out of range: the key, the value and the problem.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{key} = {value}: {problem}")]
+pub struct GridError {
+    /// The key path, e.g. `dataset.grid.x`.
+    pub key: &'static str,
+    /// The value.
+    pub value: f64,
+    /// What is wrong.
+    pub problem: &'static str,
+}
 
 /// One axis of the grid, relative to the rest pose: `min, min + step, …` up to `max`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -41,8 +51,8 @@ impl AxisRange {
         self.min + k as f64 * self.step
     }
 
-    fn validate(&self, key: &'static str) -> Result<(), DatasetError> {
-        let bad = |value: f64, problem: &'static str| Err(DatasetError::Config { key, value, problem });
+    fn validate(&self, key: &'static str) -> Result<(), GridError> {
+        let bad = |value: f64, problem: &'static str| Err(GridError { key, value, problem });
         if !(self.min.is_finite() && self.max.is_finite()) || self.max < self.min {
             return bad(self.max, "max must be finite and ≥ min");
         }
@@ -86,19 +96,20 @@ impl Default for PoseGrid {
 }
 
 impl PoseGrid {
-    fn axes(&self) -> [&AxisRange; 5] {
+    /// The axes: x, y, z (metres), ry, rz (degrees).
+    pub fn axes(&self) -> [&AxisRange; 5] {
         [&self.x, &self.y, &self.z, &self.ry_deg, &self.rz_deg]
     }
 
     /// Checks every axis, naming the bad key.
-    pub fn validate(&self) -> Result<(), DatasetError> {
+    pub fn validate(&self) -> Result<(), GridError> {
         self.x.validate("dataset.grid.x")?;
         self.y.validate("dataset.grid.y")?;
         self.z.validate("dataset.grid.z")?;
         self.ry_deg.validate("dataset.grid.ry_deg")?;
         self.rz_deg.validate("dataset.grid.rz_deg")?;
         if self.len() > 100_000_000 {
-            return Err(DatasetError::Config {
+            return Err(GridError {
                 key: "dataset.grid",
                 value: self.len() as f64,
                 problem: "more than 1e8 poses",

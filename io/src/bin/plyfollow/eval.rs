@@ -1,0 +1,81 @@
+//! `plyfollow eval`: a model's errors over the sets of a split, as box plots and a table.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use plyfollow_io::dataset::prepare;
+use plyfollow_io::dataset::split::{self, Set};
+use plyfollow_io::estimator::Estimator;
+use plyfollow_io::eval::{self, EvalOptions};
+
+/// `plyfollow eval`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// The model folder (model.toml and its members).
+    #[arg(long, value_name = "DIR")]
+    model: PathBuf,
+    /// The prepared folder (plyfollow dataset prepare, with the model card's preprocessing).
+    #[arg(long, value_name = "DIR")]
+    prepared: PathBuf,
+    /// The split (plyfollow dataset split); default: split.csv in the prepared folder's dataset.
+    #[arg(long, value_name = "FILE")]
+    split: Option<PathBuf>,
+    /// The sets, comma-separated: test, unused_labels, unused_grasp, trainval.
+    #[arg(long, value_delimiter = ',', default_value = "test,unused_labels,unused_grasp")]
+    sets: Vec<String>,
+    /// At most this many samples per set (evenly spaced over the set).
+    #[arg(long)]
+    limit: Option<usize>,
+    /// Output folder for errors.png, errors.md and errors.csv; default: eval-<model name> in
+    /// the prepared folder.
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
+}
+
+pub fn run(a: Args) -> anyhow::Result<ExitCode> {
+    let sets = a
+        .sets
+        .iter()
+        .map(|s| Set::parse(s).with_context(|| format!("--sets: {s:?} is not a set (test, unused_labels, unused_grasp, trainval)")))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let (manifest, _) = prepare::open(&a.prepared)?;
+    let split_path = a.split.clone().unwrap_or_else(|| manifest.dataset.join("split.csv"));
+    let rows = split::read(&split_path).with_context(|| "reading the split (give --split FILE)".to_owned())?;
+    let mut est = Estimator::load_dir(&a.model).with_context(|| format!("loading the model folder {}", a.model.display()))?;
+    eval::check_match(&est, &a.model, &a.prepared, &manifest)?;
+    let name = est.card().map_or_else(|| "model".to_owned(), |c| c.name.clone());
+    let ev = eval::evaluate(
+        &mut est,
+        &a.prepared,
+        &rows,
+        &EvalOptions {
+            sets,
+            limit: a.limit,
+            progress: true,
+        },
+    )
+    .with_context(|| format!("evaluating {} with {}", a.model.display(), split_path.display()))?;
+    if ev.errors.is_empty() {
+        anyhow::bail!("{}: none of the chosen sets has a sample", split_path.display());
+    }
+    let out = a.out.unwrap_or_else(|| a.prepared.join(format!("eval-{name}")));
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let table = eval::summary(&ev);
+    let md = eval::markdown(&table);
+    std::fs::write(out.join("errors.md"), &md).with_context(|| format!("writing {}", out.join("errors.md").display()))?;
+    std::fs::write(out.join("errors.csv"), eval::csv(&table)).with_context(|| format!("writing {}", out.join("errors.csv").display()))?;
+    let png = out.join("errors.png");
+    let title = format!(
+        "{name} on {}",
+        manifest
+            .dataset
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default()
+    );
+    eval::plot(&ev, &title, &png)?;
+    print!("{md}");
+    println!("wrote {}, errors.md and errors.csv", png.display());
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,830 @@
+//! Autonomous acquisition on a cell (the paper's Sec. 2.3): the ply hangs between the robot's
+//! gripper and a fixed frame; the robot visits a grid of deformation states relative to that
+//! frame, waits for the ply to settle, takes `shots` depth images per pose from `camera/depth`,
+//! and labels each with the commanded pose. Output: the dataset format of DESIGN.md §6.
+//!
+//! **Start at rest.** Acquisition starts with the ply grasped at its rest shape: the frame
+//! holding the ply is then where the rest deformation puts it, `T_base_H = T_base_R · rest`
+//! (`R` = TCP · `flange_to_r`). That pose is written to `dataset.toml` and reused on a resume,
+//! wherever the robot is then.
+//!
+//! **Motion.** The robot is driven only through `control/command` (the UR bridge writes it to
+//! the follower program): a proportional twist towards the target, saturated at
+//! `max_speed`/`max_angular_speed`, at `rate_hz`, each command valid for `command_valid_for`.
+//! Acquisition stands in for the control node: it holds the `alive/control` liveliness token, so
+//! a bridge stops the robot when acquisition goes away. **Do not run the control node at the
+//! same time.** Any robot fault (protective or emergency stop, robot not running, link down)
+//! stops the run with an error; what was recorded is kept.
+//!
+//! **Order and resume.** Poses are visited in the grid's boustrophedon order (consecutive poses
+//! one step apart, so moves stay short). A pose's frames are written under temporary names and
+//! renamed, then its label lines are appended to `parts/<grasp>.csv` in one write and synced.
+//! A rerun into the same folder with the same settings skips the poses found complete there, so
+//! an interrupted run resumes without duplicating or losing frames. When every pose is done,
+//! `labels.csv` is written.
+
+use std::collections::BTreeMap;
+use std::fs::{self, OpenOptions};
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use nalgebra::{Isometry3, Vector3};
+use plyfollow_core::{Deformation, PoseVec};
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+use tokio::sync::{mpsc, watch};
+use tracing::{info, warn};
+use zenoh::Wait;
+
+use super::grid::PoseGrid;
+use super::{FORMAT_VERSION, LABELS_HEADER, first_difference, tmp_path};
+use crate::clock::wall_us;
+use crate::keys::Keys;
+use crate::msg::control::{CommandMode, TwistCommand};
+use crate::msg::depth::{DepthFrame, DepthPixels};
+use crate::msg::robot::{LinkState, ROBOT_MODE_RUNNING, RobotState};
+
+/// Why acquisition stopped.
+#[derive(Debug, Error)]
+pub enum AcquireError {
+    /// A file could not be read or written.
+    #[error("{}: {source}", .path.display())]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// The output folder holds a dataset acquired with other settings.
+    #[error("{}: acquired with other settings ({key} differs): choose another --out, or delete the folder to start over", .path.display())]
+    Mismatch {
+        /// `dataset.toml`.
+        path: PathBuf,
+        /// The first key that differs.
+        key: String,
+    },
+    /// A file is not readable.
+    #[error("{}: {message}", .path.display())]
+    Parse {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+    /// A setting is out of range.
+    #[error("{option}: {problem}")]
+    Option {
+        /// The option.
+        option: &'static str,
+        /// What is wrong.
+        problem: String,
+    },
+    /// Zenoh failed.
+    #[error("zenoh: {0}")]
+    Zenoh(String),
+    /// Nothing came on a key in time.
+    #[error("no {what} on {key} within {secs} s: {hint}")]
+    Silent {
+        /// What was expected.
+        what: &'static str,
+        /// The key.
+        key: String,
+        /// How long it waited.
+        secs: f64,
+        /// What to check.
+        hint: &'static str,
+    },
+    /// The robot cannot move (or stopped moving) as commanded.
+    #[error("pose {pose}: {problem} (the robot is commanded to zero; {done} poses are recorded, run again to resume)")]
+    Robot {
+        /// The pose id.
+        pose: usize,
+        /// What happened.
+        problem: String,
+        /// Poses recorded so far.
+        done: usize,
+    },
+    /// Stopped on request (Ctrl-C).
+    #[error("interrupted at pose {pose}: {done} poses are recorded, run again to resume")]
+    Interrupted {
+        /// The pose being visited.
+        pose: usize,
+        /// Poses recorded so far.
+        done: usize,
+    },
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> AcquireError + '_ {
+    move |source| AcquireError::Io {
+        path: path.to_owned(),
+        source,
+    }
+}
+
+/// The settings of an acquisition (all recorded in `dataset.toml`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AcquireSettings {
+    /// The grid, relative to `rest`.
+    pub grid: PoseGrid,
+    /// The rest deformation (the state at the start).
+    pub rest: Deformation,
+    /// Share of the grid visited.
+    pub fraction: f64,
+    /// Seed of the sample.
+    pub seed: u64,
+    /// The grasp configuration's name (how the frame holds the ply).
+    pub grasp: String,
+    /// Images per pose.
+    pub shots: u32,
+    /// Wait after the robot reached a pose, s.
+    pub settle_s: f64,
+    /// Largest linear speed, m/s.
+    pub max_speed_m_s: f64,
+    /// Largest angular speed, rad/s.
+    pub max_angular_speed_rad_s: f64,
+    /// The commands' acceleration, m/s² (rad/s²).
+    pub acceleration: f64,
+    /// Proportional gain of the move, 1/s.
+    pub gain: f64,
+    /// A pose is reached when the TCP is this close, m…
+    pub tolerance_m: f64,
+    /// …and this close in rotation, rad.
+    pub tolerance_rad: f64,
+    /// The longest a move may take, s.
+    pub move_timeout_s: f64,
+    /// Command rate, Hz.
+    pub rate_hz: f64,
+    /// How long each command is valid, ms.
+    pub command_valid_for_ms: f64,
+    /// The point R in the flange frame (the core's `flange_to_r`).
+    pub flange_to_r: PoseVec,
+}
+
+impl Default for AcquireSettings {
+    fn default() -> Self {
+        AcquireSettings {
+            grid: PoseGrid::default(),
+            rest: Deformation::new(0.0, 0.60, 0.0, 0.0, 0.0),
+            fraction: 1.0,
+            seed: 1,
+            grasp: "g5".to_owned(),
+            shots: 2,
+            settle_s: 0.5,
+            max_speed_m_s: 0.10,
+            max_angular_speed_rad_s: 0.35,
+            acceleration: 0.5,
+            gain: 4.0,
+            tolerance_m: 0.001,
+            tolerance_rad: 0.2f64.to_radians(),
+            move_timeout_s: 10.0,
+            rate_hz: 125.0,
+            command_valid_for_ms: 50.0,
+            flange_to_r: PoseVec::IDENTITY,
+        }
+    }
+}
+
+impl AcquireSettings {
+    fn validate(&self) -> Result<(), AcquireError> {
+        let bad = |option, problem: String| Err(AcquireError::Option { option, problem });
+        self.grid.validate().map_err(|e| AcquireError::Option {
+            option: "grid",
+            problem: e.to_string(),
+        })?;
+        if !(self.fraction > 0.0 && self.fraction <= 1.0) {
+            return bad("--fraction", format!("{} must be in (0, 1]", self.fraction));
+        }
+        if self.shots == 0 {
+            return bad("--shots", "must be at least 1".into());
+        }
+        if self.grasp.is_empty() || self.grasp.contains([',', '/', '\\']) {
+            return bad("--grasp", format!("{:?}: a name without commas or slashes", self.grasp));
+        }
+        for (option, v, lo, hi) in [
+            ("--settle-s", self.settle_s, 0.0, 60.0),
+            ("--max-speed", self.max_speed_m_s, 1e-3, 0.25),
+            ("--max-angular-speed", self.max_angular_speed_rad_s, 1e-3, 1.0),
+            ("--acceleration", self.acceleration, 0.05, 2.0),
+            ("--gain", self.gain, 0.1, 20.0),
+            ("--tolerance-mm", self.tolerance_m * 1000.0, 0.1, 20.0),
+            ("--tolerance-deg", self.tolerance_rad.to_degrees(), 0.01, 5.0),
+            ("--move-timeout-s", self.move_timeout_s, 0.5, 600.0),
+            ("--rate-hz", self.rate_hz, 10.0, 500.0),
+            ("command_valid_for_ms", self.command_valid_for_ms, 5.0, 500.0),
+        ] {
+            if !(v.is_finite() && v >= lo && v <= hi) {
+                return bad(option, format!("{v} must be in [{lo}, {hi}]"));
+            }
+        }
+        if !self.rest.is_finite() || !self.flange_to_r.is_finite() {
+            return bad("rest / flange_to_r", "must be finite".into());
+        }
+        Ok(())
+    }
+}
+
+/// `dataset.toml` of an acquired dataset.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Manifest {
+    format: u32,
+    what: String,
+    source: SourceRecord,
+    labels: String,
+    frames: String,
+    camera: CameraRecord,
+    poses: PosesRecord,
+    grasps: Vec<GraspRecord>,
+    acquisition: AcquisitionRecord,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SourceRecord {
+    kind: String,
+    cell: String,
+    generator: String,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct CameraRecord {
+    width: u32,
+    height: u32,
+    depth_unit_m: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct PosesRecord {
+    rest: Deformation,
+    grid: PoseGrid,
+    grid_poses: usize,
+    fraction: f64,
+    poses_per_grasp: usize,
+    shots: u32,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct GraspRecord {
+    name: String,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct AcquisitionRecord {
+    settings: AcquireSettings,
+    /// The frame holding the ply (its point H) in the base frame, measured at the start.
+    holding_frame: PoseVec,
+}
+
+/// What a run did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct AcquireReport {
+    /// Poses to visit.
+    pub poses: usize,
+    /// Poses found complete from an earlier run.
+    pub resumed: usize,
+    /// Poses recorded by this run.
+    pub recorded: usize,
+    /// Frames written by this run.
+    pub frames_written: usize,
+    /// Whether the dataset is complete (`labels.csv` written).
+    pub complete: bool,
+}
+
+/// Options of a run beyond the settings.
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    /// The cell's name (recorded).
+    pub cell: String,
+    /// Show a progress bar.
+    pub progress: bool,
+    /// Stop after recording this many poses (simulates an interruption; for tests).
+    pub max_poses: Option<usize>,
+}
+
+/// The latest readings, shared with the Zenoh callbacks.
+struct Inputs {
+    state: watch::Receiver<Option<RobotState>>,
+    frames: mpsc::Receiver<DepthFrame>,
+}
+
+/// Robot state that forbids motion, if any.
+fn robot_fault(s: &RobotState) -> Option<String> {
+    if s.link != LinkState::Connected {
+        return Some(format!(
+            "the UR link is down ({})",
+            s.last_error.as_deref().unwrap_or("no reason given")
+        ));
+    }
+    if s.emergency_stop {
+        return Some("emergency stop".into());
+    }
+    if s.protective_stop {
+        return Some("protective stop".into());
+    }
+    if s.robot_mode != ROBOT_MODE_RUNNING {
+        return Some(format!("robot mode {} (not running)", s.robot_mode));
+    }
+    None
+}
+
+/// The base-frame twist that moves `tcp` towards `target`, saturated; and the remaining
+/// distance and angle.
+pub fn move_twist(tcp: &Isometry3<f64>, target: &Isometry3<f64>, s: &AcquireSettings) -> ([f64; 6], f64, f64) {
+    let dp: Vector3<f64> = target.translation.vector - tcp.translation.vector;
+    let dr: Vector3<f64> = (target.rotation * tcp.rotation.inverse()).scaled_axis();
+    let mut v = dp * s.gain;
+    let mut w = dr * s.gain;
+    if v.norm() > s.max_speed_m_s {
+        v *= s.max_speed_m_s / v.norm();
+    }
+    if w.norm() > s.max_angular_speed_rad_s {
+        w *= s.max_angular_speed_rad_s / w.norm();
+    }
+    ([v.x, v.y, v.z, w.x, w.y, w.z], dp.norm(), dr.norm())
+}
+
+/// The TCP pose that puts the ply in state `d`, given the frame `h` (H in base).
+pub fn tcp_for(h: &Isometry3<f64>, d: &Deformation, flange_to_r: &PoseVec) -> Isometry3<f64> {
+    // T_base_H = T_base_TCP · T_TCP_R · T_R_H  ⇒  T_base_TCP = T_base_H · d⁻¹ · flange_to_r⁻¹.
+    h * d.to_pose().inverse() * flange_to_r.to_isometry().inverse()
+}
+
+fn pose_of(v: &[f64; 6]) -> Isometry3<f64> {
+    PoseVec {
+        translation: [v[0], v[1], v[2]],
+        rotation_vector: [v[3], v[4], v[5]],
+    }
+    .to_isometry()
+}
+
+struct Commander {
+    publisher: zenoh::pubsub::Publisher<'static>,
+    seq: u64,
+    valid_for_us: u64,
+    acceleration: f64,
+}
+
+impl Commander {
+    fn send(&mut self, mode: CommandMode, twist: [f64; 6]) -> Result<(), AcquireError> {
+        self.seq += 1;
+        let c = TwistCommand {
+            seq: self.seq,
+            stamp_us: wall_us(),
+            valid_for_us: self.valid_for_us,
+            mode,
+            twist,
+            acceleration: self.acceleration,
+        };
+        let bytes = serde_json::to_vec(&c).map_err(|e| AcquireError::Zenoh(e.to_string()))?;
+        self.publisher.put(bytes).wait().map_err(|e| AcquireError::Zenoh(e.to_string()))
+    }
+
+    fn stop(&mut self) {
+        if let Err(e) = self.send(CommandMode::Stop, [0.0; 6]) {
+            warn!("acquire: could not send the stop command: {e}");
+        }
+    }
+}
+
+/// Journal lines of one grasp: pose → its label lines.
+fn read_journal(path: &Path, shots: u32) -> Result<BTreeMap<usize, Vec<String>>, AcquireError> {
+    let mut m: BTreeMap<usize, Vec<String>> = BTreeMap::new();
+    let text = match fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(m),
+        Err(e) => return Err(io_err(path)(e)),
+    };
+    // Only whole lines count: a line cut by an interruption has no newline.
+    let complete = text.rfind('\n').map_or("", |i| &text[..=i]);
+    for (i, line) in complete.lines().enumerate() {
+        let f: Vec<&str> = line.split(',').collect();
+        let pose = f
+            .get(2)
+            .and_then(|p| p.parse::<usize>().ok())
+            .filter(|_| f.len() == 9)
+            .ok_or_else(|| AcquireError::Parse {
+                path: path.to_owned(),
+                message: format!("line {}: {line:?} is not a label line", i + 1),
+            })?;
+        m.entry(pose).or_default().push(line.to_owned());
+    }
+    m.retain(|_, lines| lines.len() == shots as usize);
+    Ok(m)
+}
+
+fn depth_mm(frame: &DepthFrame) -> Vec<u16> {
+    match &frame.pixels {
+        DepthPixels::Millimetres(v) => v.clone(),
+        DepthPixels::Metres(v) => v
+            .iter()
+            .map(|m| {
+                if m.is_finite() && *m > 0.0 {
+                    (f64::from(*m) * 1000.0).round().clamp(0.0, f64::from(u16::MAX)) as u16
+                } else {
+                    0
+                }
+            })
+            .collect(),
+    }
+}
+
+/// Runs (or resumes) an acquisition into `out`: the cell's robot must be driven by a UR bridge
+/// on the same Zenoh network (`plyfollow run --nodes ur`, or the one `plyfollow dataset acquire`
+/// starts), its camera must publish `camera/depth`. `stop` ends the run early when it turns
+/// true (Ctrl-C).
+pub async fn acquire(
+    session: &zenoh::Session,
+    keys: &Keys,
+    settings: &AcquireSettings,
+    out: &Path,
+    opts: &RunOptions,
+    mut stop: watch::Receiver<bool>,
+) -> Result<AcquireReport, AcquireError> {
+    settings.validate()?;
+    let zerr = |e: zenoh::Error| AcquireError::Zenoh(e.to_string());
+    // Inputs.
+    let (state_tx, state_rx) = watch::channel::<Option<RobotState>>(None);
+    let _state_sub = session
+        .declare_subscriber(keys.robot_state())
+        .callback(move |sample| {
+            if let Ok(s) = serde_json::from_slice::<RobotState>(&sample.payload().to_bytes()) {
+                let _ = state_tx.send(Some(s));
+            }
+        })
+        .await
+        .map_err(zerr)?;
+    let (frame_tx, frame_rx) = mpsc::channel::<DepthFrame>(4);
+    let _frame_sub = session
+        .declare_subscriber(keys.camera_depth())
+        .callback(move |sample| {
+            if let Ok(f) = DepthFrame::decode(&sample.payload().to_bytes()) {
+                // The newest frames matter; when the queue is full this one is dropped.
+                let _ = frame_tx.try_send(f);
+            }
+        })
+        .await
+        .map_err(zerr)?;
+    let _token = session.liveliness().declare_token(keys.alive("control")).await.map_err(zerr)?;
+    let publisher = session
+        .declare_publisher(keys.control_command())
+        .express(true)
+        .await
+        .map_err(zerr)?;
+    let mut cmd = Commander {
+        publisher,
+        seq: 0,
+        valid_for_us: (settings.command_valid_for_ms * 1000.0) as u64,
+        acceleration: settings.acceleration,
+    };
+    let mut inputs = Inputs {
+        state: state_rx,
+        frames: frame_rx,
+    };
+
+    // The first readings.
+    let first_state = wait_state(&mut inputs, keys).await?;
+    let first_frame = tokio::time::timeout(Duration::from_secs(5), inputs.frames.recv())
+        .await
+        .ok()
+        .flatten()
+        .ok_or_else(|| AcquireError::Silent {
+            what: "depth frame",
+            key: keys.camera_depth(),
+            secs: 5.0,
+            hint: "is the camera node running on this cell?",
+        })?;
+
+    // The manifest: new, or the one being resumed.
+    fs::create_dir_all(out.join("parts")).map_err(io_err(out))?;
+    let man_path = out.join("dataset.toml");
+    let order = settings.grid.visit_order(settings.fraction, settings.seed);
+    let holding = if man_path.exists() {
+        let text = fs::read_to_string(&man_path).map_err(io_err(&man_path))?;
+        let old: Manifest = toml::from_str(&text).map_err(|e| AcquireError::Parse {
+            path: man_path.clone(),
+            message: e.to_string(),
+        })?;
+        let mut probe = old.clone();
+        probe.acquisition.settings = settings.clone();
+        probe.camera.width = first_frame.width;
+        probe.camera.height = first_frame.height;
+        let a = toml::Value::try_from(&old).map_err(|e| AcquireError::Parse {
+            path: man_path.clone(),
+            message: e.to_string(),
+        })?;
+        let b = toml::Value::try_from(&probe).map_err(|e| AcquireError::Parse {
+            path: man_path.clone(),
+            message: e.to_string(),
+        })?;
+        if let Some(key) = first_difference(&a, &b, "") {
+            return Err(AcquireError::Mismatch { path: man_path, key });
+        }
+        info!("acquire: resuming {} (holding frame from the first run)", out.display());
+        old.acquisition.holding_frame.to_isometry()
+    } else {
+        if let Some(p) = robot_fault(&first_state) {
+            return Err(AcquireError::Robot {
+                pose: 0,
+                problem: p,
+                done: 0,
+            });
+        }
+        // Start at rest: H = R · rest.
+        let r = pose_of(&first_state.tcp_pose) * settings.flange_to_r.to_isometry();
+        let h = r * settings.rest.to_pose();
+        let man = Manifest {
+            format: FORMAT_VERSION,
+            what: "depth images of a ply held by the robot and a fixed frame, labelled with the commanded deformation state".into(),
+            source: SourceRecord {
+                kind: "cell".into(),
+                cell: opts.cell.clone(),
+                generator: format!("plyfollow {}", env!("CARGO_PKG_VERSION")),
+            },
+            labels: "labels.csv".into(),
+            frames: "frames".into(),
+            camera: CameraRecord {
+                width: first_frame.width,
+                height: first_frame.height,
+                depth_unit_m: 0.001,
+            },
+            poses: PosesRecord {
+                rest: settings.rest,
+                grid: settings.grid,
+                grid_poses: settings.grid.len(),
+                fraction: settings.fraction,
+                poses_per_grasp: order.len(),
+                shots: settings.shots,
+            },
+            grasps: vec![GraspRecord {
+                name: settings.grasp.clone(),
+            }],
+            acquisition: AcquisitionRecord {
+                settings: settings.clone(),
+                holding_frame: PoseVec::from_isometry(&h),
+            },
+        };
+        let text = toml::to_string_pretty(&man).map_err(|e| AcquireError::Parse {
+            path: man_path.clone(),
+            message: e.to_string(),
+        })?;
+        let tmp = tmp_path(&man_path);
+        fs::write(&tmp, text).map_err(io_err(&tmp))?;
+        fs::rename(&tmp, &man_path).map_err(io_err(&man_path))?;
+        info!(holding_frame = ?PoseVec::from_isometry(&h), "acquire: started at rest; the holding frame is recorded");
+        h
+    };
+
+    let journal_path = out.join("parts").join(format!("{}.csv", settings.grasp));
+    let mut done = read_journal(&journal_path, settings.shots)?;
+    let resumed = order.iter().filter(|p| done.contains_key(p)).count();
+    let frames_dir = out.join("frames").join(&settings.grasp);
+    fs::create_dir_all(&frames_dir).map_err(io_err(&frames_dir))?;
+    let bar = if opts.progress {
+        ProgressBar::new(order.len() as u64)
+    } else {
+        ProgressBar::with_draw_target(Some(order.len() as u64), ProgressDrawTarget::hidden())
+    };
+    bar.set_style(
+        ProgressStyle::with_template("acquiring {bar:40} {pos}/{len} poses · {per_sec} · ETA {eta} · {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.set_position(resumed as u64);
+
+    let period = Duration::from_secs_f64(1.0 / settings.rate_hz);
+    let mut recorded = 0usize;
+    let mut frames_written = 0usize;
+    let result: Result<(), AcquireError> = async {
+        for &pose in &order {
+            if done.contains_key(&pose) {
+                continue;
+            }
+            if opts.max_poses.is_some_and(|m| recorded >= m) {
+                break;
+            }
+            let n_done = done.len();
+            let d = settings.grid.deformation(pose, &settings.rest);
+            let target = tcp_for(&holding, &d, &settings.flange_to_r);
+            bar.set_message(format!("pose {pose}"));
+            // Move.
+            let started = Instant::now();
+            let mut ticker = tokio::time::interval(period);
+            ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+            let mut within = 0u32;
+            loop {
+                ticker.tick().await;
+                if *stop.borrow_and_update() {
+                    return Err(AcquireError::Interrupted { pose, done: n_done });
+                }
+                let Some(s) = inputs.state.borrow().clone() else { continue };
+                if let Some(problem) = robot_fault(&s) {
+                    return Err(AcquireError::Robot {
+                        pose,
+                        problem,
+                        done: n_done,
+                    });
+                }
+                if wall_us().saturating_sub(s.stamp_us) > 500_000 {
+                    return Err(AcquireError::Robot {
+                        pose,
+                        problem: "robot/state is older than 0.5 s".into(),
+                        done: n_done,
+                    });
+                }
+                let (twist, dist, angle) = move_twist(&pose_of(&s.tcp_pose), &target, settings);
+                if dist <= settings.tolerance_m && angle <= settings.tolerance_rad {
+                    within += 1;
+                    if within >= 3 {
+                        break;
+                    }
+                } else {
+                    within = 0;
+                }
+                if started.elapsed().as_secs_f64() > settings.move_timeout_s {
+                    return Err(AcquireError::Robot {
+                        pose,
+                        problem: format!(
+                            "not reached within {} s ({:.1} mm, {:.2}° away): is it reachable?",
+                            settings.move_timeout_s,
+                            dist * 1000.0,
+                            angle.to_degrees()
+                        ),
+                        done: n_done,
+                    });
+                }
+                cmd.send(CommandMode::Follow, twist)?;
+            }
+            cmd.stop();
+            // Settle, then the shots: frames exposed after the settling time.
+            let settled_us = wall_us() + (settings.settle_s * 1e6) as u64;
+            let mut lines = String::new();
+            let mut shot = 0u32;
+            let wait_until = Instant::now() + Duration::from_secs_f64(settings.settle_s + 5.0);
+            while shot < settings.shots {
+                if *stop.borrow_and_update() {
+                    return Err(AcquireError::Interrupted { pose, done: n_done });
+                }
+                let remaining = wait_until.saturating_duration_since(Instant::now());
+                let frame = match tokio::time::timeout(remaining.min(Duration::from_millis(100)), inputs.frames.recv()).await {
+                    Ok(Some(f)) => f,
+                    Ok(None) => return Err(AcquireError::Zenoh("the camera subscriber closed".into())),
+                    Err(_) if remaining.is_zero() => {
+                        return Err(AcquireError::Silent {
+                            what: "depth frame",
+                            key: keys.camera_depth(),
+                            secs: settings.settle_s + 5.0,
+                            hint: "the camera stopped publishing",
+                        });
+                    }
+                    Err(_) => continue,
+                };
+                if frame.stamp_us < settled_us {
+                    continue;
+                }
+                if let Some(s) = inputs.state.borrow().as_ref()
+                    && let Some(problem) = robot_fault(s)
+                {
+                    return Err(AcquireError::Robot {
+                        pose,
+                        problem,
+                        done: n_done,
+                    });
+                }
+                let rel = format!("frames/{}/{pose}-{shot}.png", settings.grasp);
+                let path = out.join(&rel);
+                let tmp = tmp_path(&path);
+                crate::depth_png::write(&tmp, frame.width, frame.height, &depth_mm(&frame)).map_err(|e| AcquireError::Io {
+                    path: tmp.clone(),
+                    source: std::io::Error::other(e.to_string()),
+                })?;
+                fs::rename(&tmp, &path).map_err(io_err(&path))?;
+                use std::fmt::Write as _;
+                let _ = writeln!(
+                    lines,
+                    "{rel},{},{pose},{shot},{},{},{},{},{}",
+                    settings.grasp, d.x, d.y, d.z, d.ry, d.rz
+                );
+                shot += 1;
+                frames_written += 1;
+            }
+            // One append per pose, synced: a pose is either in the journal whole or not at all.
+            let mut f = OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&journal_path)
+                .map_err(io_err(&journal_path))?;
+            f.write_all(lines.as_bytes()).map_err(io_err(&journal_path))?;
+            f.sync_data().map_err(io_err(&journal_path))?;
+            done.insert(pose, lines.lines().map(str::to_owned).collect());
+            recorded += 1;
+            bar.inc(1);
+        }
+        Ok(())
+    }
+    .await;
+    cmd.stop();
+    let complete = order.iter().all(|p| done.contains_key(p));
+    if complete {
+        let mut labels = String::from(LABELS_HEADER);
+        labels.push('\n');
+        for p in &order {
+            for l in &done[p] {
+                labels.push_str(l);
+                labels.push('\n');
+            }
+        }
+        let path = out.join("labels.csv");
+        let tmp = tmp_path(&path);
+        fs::write(&tmp, labels).map_err(io_err(&tmp))?;
+        fs::rename(&tmp, &path).map_err(io_err(&path))?;
+        bar.finish_with_message("done");
+    } else {
+        bar.abandon_with_message("stopped: run again to resume");
+    }
+    result?;
+    Ok(AcquireReport {
+        poses: order.len(),
+        resumed,
+        recorded,
+        frames_written,
+        complete,
+    })
+}
+
+async fn wait_state(inputs: &mut Inputs, keys: &Keys) -> Result<RobotState, AcquireError> {
+    let got = tokio::time::timeout(Duration::from_secs(5), inputs.state.wait_for(|s| s.is_some())).await;
+    match got {
+        Ok(Ok(s)) => s.clone().ok_or_else(|| AcquireError::Zenoh("robot state vanished".into())),
+        _ => Err(AcquireError::Silent {
+            what: "robot state",
+            key: keys.robot_state(),
+            secs: 5.0,
+            hint: "is the UR bridge running (plyfollow run --nodes ur)?",
+        }),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_tcp_for_the_rest_state_is_where_acquisition_started() {
+        let start = PoseVec {
+            translation: [0.1, 0.35, 0.4],
+            rotation_vector: [0.0, 0.0, 0.3],
+        }
+        .to_isometry();
+        let f2r = PoseVec {
+            translation: [0.0, 0.02, 0.1],
+            rotation_vector: [0.0, 0.1, 0.0],
+        };
+        let rest = Deformation::new(0.0, 0.6, 0.0, 0.0, 0.0);
+        let h = start * f2r.to_isometry() * rest.to_pose();
+        let back = tcp_for(&h, &rest, &f2r);
+        assert!((back.translation.vector - start.translation.vector).norm() < 1e-12);
+        // A larger y (the person farther away) puts the robot closer to the frame: −y in R.
+        let farther = Deformation::new(0.0, 0.63, 0.0, 0.0, 0.0);
+        let t = tcp_for(&h, &farther, &f2r);
+        let in_r = (start * f2r.to_isometry()).inverse() * t * f2r.to_isometry();
+        assert!((in_r.translation.vector.y + 0.03).abs() < 1e-12, "{:?}", in_r.translation);
+    }
+
+    #[test]
+    fn the_move_twist_is_saturated_and_points_at_the_target() {
+        let s = AcquireSettings::default();
+        let tcp = Isometry3::identity();
+        let target = PoseVec {
+            translation: [0.3, 0.0, -0.4],
+            rotation_vector: [0.0, 0.0, 0.5],
+        }
+        .to_isometry();
+        let (t, dist, angle) = move_twist(&tcp, &target, &s);
+        let v = Vector3::new(t[0], t[1], t[2]);
+        assert!((v.norm() - s.max_speed_m_s).abs() < 1e-12);
+        assert!((v.normalize() - Vector3::new(0.6, 0.0, -0.8)).norm() < 1e-12);
+        assert!((t[5] - s.max_angular_speed_rad_s).abs() < 1e-12);
+        assert!((dist - 0.5).abs() < 1e-12 && (angle - 0.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_journal_keeps_only_whole_poses() {
+        let dir = std::env::temp_dir().join(format!("plyfollow-journal-{}", std::process::id()));
+        fs::create_dir_all(&dir).expect("dir");
+        let p = dir.join("g5.csv");
+        fs::write(
+            &p,
+            "frames/g5/3-0.png,g5,3,0,0,0.6,0,0,0\nframes/g5/3-1.png,g5,3,1,0,0.6,0,0,0\nframes/g5/4-0.png,g5,4,0,0,0.6,0,0,0\nframes/g5/4-1.png,g5,4,1,0,0.6",
+        )
+        .expect("write");
+        let j = read_journal(&p, 2).expect("journal");
+        assert_eq!(j.keys().copied().collect::<Vec<_>>(), vec![3], "pose 4's second line was cut");
+        fs::remove_dir_all(&dir).ok();
+    }
+}

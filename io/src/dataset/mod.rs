@@ -1,0 +1,330 @@
+//! Datasets (DESIGN.md §6) on the deployment side: reading a dataset folder, the paper's split
+//! ([`split`]) and the deployment preprocessing over every frame ([`prepare`]).
+//!
+//! A dataset is a folder with `dataset.toml`, `labels.csv` and `frames/`. The simulator
+//! (`plyfollow-sim dataset`) and a real cell (`plyfollow dataset acquire`) write it; this module
+//! reads only what every source records: the layout version, where the labels and frames are,
+//! the depth unit, the rest pose and the pose grid (which give the envelope and the resolution),
+//! and the grasp configurations. Everything else in `dataset.toml` (the simulator's material and
+//! ply model, …) is kept as it is and not interpreted here.
+
+pub mod acquire;
+pub mod grid;
+pub mod prepare;
+pub mod split;
+
+use std::fs;
+use std::path::{Path, PathBuf};
+
+use plyfollow_core::{Axis, Deformation, PerAxis};
+use thiserror::Error;
+
+use grid::{AxisRange, PoseGrid};
+
+/// The dataset layout version this code reads.
+pub const FORMAT_VERSION: u32 = 1;
+
+/// Why a dataset (or a file made from one) cannot be used.
+#[derive(Debug, Error)]
+pub enum DatasetError {
+    /// A file could not be read or written.
+    #[error("{}: {source}", .path.display())]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// A file is not what it should be: the file, where in it, and what is wrong.
+    #[error("{}: {at}: {problem}", .path.display())]
+    Invalid {
+        /// The file.
+        path: PathBuf,
+        /// The key path or `line N`.
+        at: String,
+        /// What is wrong.
+        problem: String,
+    },
+    /// An option of the command is out of range.
+    #[error("{option}: {problem}")]
+    Option {
+        /// The option, e.g. `--fraction`.
+        option: &'static str,
+        /// What is wrong.
+        problem: String,
+    },
+    /// A frame could not be preprocessed.
+    #[error("{}: {problem}", .path.display())]
+    Frame {
+        /// The frame.
+        path: PathBuf,
+        /// What is wrong.
+        problem: String,
+    },
+}
+
+pub(crate) fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> DatasetError + '_ {
+    move |source| DatasetError::Io {
+        path: path.to_owned(),
+        source,
+    }
+}
+
+pub(crate) fn invalid(path: &Path, at: impl Into<String>, problem: impl Into<String>) -> DatasetError {
+    DatasetError::Invalid {
+        path: path.to_owned(),
+        at: at.into(),
+        problem: problem.into(),
+    }
+}
+
+/// What `plyfollow` needs to know of a dataset.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DatasetInfo {
+    /// The folder.
+    pub dir: PathBuf,
+    /// `dataset.toml`'s layout version.
+    pub format: u32,
+    /// The labels file (absolute).
+    pub labels: PathBuf,
+    /// The frames folder (absolute).
+    pub frames: PathBuf,
+    /// The unit of the PNG values, metres.
+    pub depth_unit_m: f64,
+    /// The rest pose the grid is centred on.
+    pub rest: Deformation,
+    /// The pose grid (x, y, z in metres, ry, rz in degrees).
+    pub grid: PoseGrid,
+    /// Grasp configuration names, in order.
+    pub grasps: Vec<String>,
+}
+
+impl DatasetInfo {
+    /// Reads `dir/dataset.toml`.
+    pub fn read(dir: &Path) -> Result<DatasetInfo, DatasetError> {
+        let path = dir.join("dataset.toml");
+        let text = fs::read_to_string(&path).map_err(io_err(&path))?;
+        let doc: toml::Table = toml::from_str(&text).map_err(|e| invalid(&path, "TOML", e.to_string()))?;
+        let get = |key: &str| -> Result<&toml::Value, DatasetError> {
+            let mut v: Option<&toml::Value> = None;
+            let mut table = Some(&doc);
+            for part in key.split('.') {
+                v = table.and_then(|t| t.get(part));
+                table = v.and_then(|x| x.as_table());
+            }
+            v.ok_or_else(|| invalid(&path, key, "missing"))
+        };
+        let num = |key: &str| -> Result<f64, DatasetError> {
+            let v = get(key)?;
+            v.as_float()
+                .or_else(|| v.as_integer().map(|i| i as f64))
+                .filter(|x| x.is_finite())
+                .ok_or_else(|| invalid(&path, key, format!("{v} is not a finite number")))
+        };
+        let string = |key: &str| -> Result<String, DatasetError> {
+            get(key)?
+                .as_str()
+                .map(str::to_owned)
+                .ok_or_else(|| invalid(&path, key, "not a string"))
+        };
+        let format = get("format")?
+            .as_integer()
+            .ok_or_else(|| invalid(&path, "format", "not an integer"))?;
+        if format != i64::from(FORMAT_VERSION) {
+            return Err(invalid(
+                &path,
+                "format",
+                format!("{format}: this plyfollow reads dataset format {FORMAT_VERSION}"),
+            ));
+        }
+        let depth_unit_m = num("camera.depth_unit_m")?;
+        if depth_unit_m <= 0.0 {
+            return Err(invalid(&path, "camera.depth_unit_m", format!("{depth_unit_m} must be > 0")));
+        }
+        let rest = Deformation::new(
+            num("poses.rest.x")?,
+            num("poses.rest.y")?,
+            num("poses.rest.z")?,
+            num("poses.rest.ry")?,
+            num("poses.rest.rz")?,
+        );
+        let mut axes = [AxisRange {
+            min: 0.0,
+            max: 0.0,
+            step: 1.0,
+        }; 5];
+        for (g, name) in axes.iter_mut().zip(["x", "y", "z", "ry_deg", "rz_deg"]) {
+            let key = format!("poses.grid.{name}");
+            *g = AxisRange {
+                min: num(&format!("{key}.min"))?,
+                max: num(&format!("{key}.max"))?,
+                step: num(&format!("{key}.step"))?,
+            };
+        }
+        let grid = PoseGrid {
+            x: axes[0],
+            y: axes[1],
+            z: axes[2],
+            ry_deg: axes[3],
+            rz_deg: axes[4],
+        };
+        grid.validate().map_err(|e| {
+            invalid(
+                &path,
+                e.key.replacen("dataset.", "poses.", 1),
+                format!("{}: {}", e.value, e.problem),
+            )
+        })?;
+        let grasps = match get("grasps")? {
+            toml::Value::Array(a) => a
+                .iter()
+                .enumerate()
+                .map(|(i, g)| {
+                    g.get("name")
+                        .and_then(toml::Value::as_str)
+                        .or_else(|| g.as_str())
+                        .map(str::to_owned)
+                        .ok_or_else(|| invalid(&path, format!("grasps[{i}]"), "needs a name"))
+                })
+                .collect::<Result<Vec<_>, _>>()?,
+            _ => return Err(invalid(&path, "grasps", "not an array")),
+        };
+        Ok(DatasetInfo {
+            dir: dir.to_owned(),
+            format: FORMAT_VERSION,
+            labels: dir.join(string("labels")?),
+            frames: dir.join(string("frames")?),
+            depth_unit_m,
+            rest,
+            grid,
+            grasps,
+        })
+    }
+
+    /// The smallest and largest labels the grid can give (rest + grid min/max; radians).
+    pub fn envelope(&self) -> (Deformation, Deformation) {
+        let r = self.rest.to_array();
+        let mut lo = [0.0; 5];
+        let mut hi = [0.0; 5];
+        for (k, g) in self.grid.axes().iter().enumerate() {
+            let unit = if k >= 3 { core::f64::consts::PI / 180.0 } else { 1.0 };
+            lo[k] = r[k] + g.min * unit;
+            hi[k] = r[k] + g.max * unit;
+        }
+        (Deformation::from_array(lo), Deformation::from_array(hi))
+    }
+
+    /// The grid steps (metres, radians): the dataset's resolution.
+    pub fn resolution(&self) -> PerAxis {
+        let mut s = [0.0; 5];
+        for (k, g) in self.grid.axes().iter().enumerate() {
+            s[k] = if k >= 3 { g.step.to_radians() } else { g.step };
+        }
+        PerAxis::from_array(s)
+    }
+
+    /// Reads the labels.
+    pub fn read_labels(&self) -> Result<Vec<LabelRow>, DatasetError> {
+        read_labels(&self.labels)
+    }
+}
+
+/// One row of `labels.csv`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LabelRow {
+    /// The frame's path, relative to the dataset folder.
+    pub frame: String,
+    /// The grasp configuration.
+    pub grasp: String,
+    /// The pose id.
+    pub pose: u64,
+    /// The shot of that pose.
+    pub shot: u32,
+    /// The label: the pose of H in R (metres, radians).
+    pub deformation: Deformation,
+}
+
+/// The header of `labels.csv`.
+pub const LABELS_HEADER: &str = "frame,grasp,pose,shot,x,y,z,ry,rz";
+
+/// Reads a `labels.csv`; an error names the file, the line and the column.
+pub fn read_labels(path: &Path) -> Result<Vec<LabelRow>, DatasetError> {
+    let text = fs::read_to_string(path).map_err(io_err(path))?;
+    let mut lines = text.lines().enumerate();
+    match lines.next() {
+        Some((_, h)) if h.trim() == LABELS_HEADER => {}
+        Some((_, h)) => return Err(invalid(path, "line 1", format!("header {h:?}, expected {LABELS_HEADER:?}"))),
+        None => return Err(invalid(path, "line 1", "empty file")),
+    }
+    let mut rows = Vec::new();
+    for (i, line) in lines {
+        if line.trim().is_empty() {
+            continue;
+        }
+        let at = |col: &str| format!("line {}, {col}", i + 1);
+        let f: Vec<&str> = line.split(',').collect();
+        if f.len() != 9 {
+            return Err(invalid(path, format!("line {}", i + 1), format!("{} fields, expected 9", f.len())));
+        }
+        let mut d = [0.0; 5];
+        for (k, axis) in Axis::ALL.iter().enumerate() {
+            let s = f[4 + k].trim();
+            d[k] = s
+                .parse::<f64>()
+                .ok()
+                .filter(|v| v.is_finite())
+                .ok_or_else(|| invalid(path, at(axis.name()), format!("{s:?} is not a finite number")))?;
+        }
+        rows.push(LabelRow {
+            frame: f[0].trim().to_owned(),
+            grasp: f[1].trim().to_owned(),
+            pose: f[2]
+                .trim()
+                .parse()
+                .map_err(|_| invalid(path, at("pose"), format!("{:?} is not a pose id", f[2])))?,
+            shot: f[3]
+                .trim()
+                .parse()
+                .map_err(|_| invalid(path, at("shot"), format!("{:?} is not a shot number", f[3])))?,
+            deformation: Deformation::from_array(d),
+        });
+    }
+    if rows.is_empty() {
+        return Err(invalid(path, "line 2", "no labels"));
+    }
+    Ok(rows)
+}
+
+/// The first key path at which two TOML values differ (for refusing to resume a dataset made
+/// with other settings, naming the setting).
+pub fn first_difference(a: &toml::Value, b: &toml::Value, path: &str) -> Option<String> {
+    match (a, b) {
+        (toml::Value::Table(x), toml::Value::Table(y)) => {
+            let keys: std::collections::BTreeSet<&String> = x.keys().chain(y.keys()).collect();
+            keys.into_iter().find_map(|k| {
+                let p = if path.is_empty() { k.clone() } else { format!("{path}.{k}") };
+                match (x.get(k), y.get(k)) {
+                    (Some(u), Some(v)) => first_difference(u, v, &p),
+                    _ => Some(p),
+                }
+            })
+        }
+        _ if a == b => None,
+        _ => Some(if path.is_empty() { "(root)".to_owned() } else { path.to_owned() }),
+    }
+}
+
+/// Writes `bytes` to `path` through a temporary file and a rename, so a reader never sees half a
+/// file.
+pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DatasetError> {
+    let tmp = tmp_path(path);
+    fs::write(&tmp, bytes).map_err(io_err(&tmp))?;
+    fs::rename(&tmp, path).map_err(io_err(path))
+}
+
+/// `name.ext` → `name.ext.partial`.
+pub(crate) fn tmp_path(path: &Path) -> PathBuf {
+    let mut s = path.as_os_str().to_owned();
+    s.push(".partial");
+    PathBuf::from(s)
+}
