@@ -401,7 +401,8 @@ pub fn plot(ev: &Evaluation, title: &str, path: &Path) -> Result<(), EvalError> 
         let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
         root.fill(&WHITE).map_err(|e| perr(&e))?;
         let root = root.titled(title, ("sans-serif", 22)).map_err(|e| perr(&e))?;
-        let (body, legend) = root.split_vertically(h - 70);
+        let (_, area_h) = root.dim_in_pixel();
+        let (body, legend) = root.split_vertically(area_h.saturating_sub(70));
         let panels = body.split_evenly((2, 3));
         let groups = sets.len() as f64;
         let per = models.len() as f64;
