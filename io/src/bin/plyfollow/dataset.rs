@@ -35,7 +35,7 @@ pub struct AcquireArgs {
     /// The dataset folder (created; an existing one with the same settings is resumed).
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
-    /// A TOML file with a [grid] table (x, y, z in m, ry_deg, rz_deg: {min, max, step});
+    /// A TOML file with a `[grid]` table (x, y, z in m, ry_deg, rz_deg: {min, max, step});
     /// default: the paper's grid (±0.105 m by 0.03 m, ±20° by 5°: 41472 poses).
     #[arg(long, value_name = "FILE")]
     grid: Option<PathBuf>,
@@ -102,7 +102,7 @@ pub struct PrepareArgs {
     /// The dataset folder.
     #[arg(value_name = "DATASET")]
     dataset: PathBuf,
-    /// A TOML file with a [preprocess] table: a model card, or e.g.
+    /// A TOML file with a `[preprocess]` table: a model card, or e.g.
     /// training/configs/compact-preprocess.toml.
     #[arg(long, value_name = "FILE")]
     preprocess: PathBuf,

@@ -27,7 +27,7 @@ pub struct Args {
     /// At most this many samples per set (evenly spaced over the set).
     #[arg(long)]
     limit: Option<usize>,
-    /// Output folder for errors.png, errors.md and errors.csv; default: eval-<model name> in
+    /// Output folder for errors.png, errors.md and errors.csv; default: eval-NAME (the card's name) in
     /// the prepared folder.
     #[arg(long, value_name = "DIR")]
     out: Option<PathBuf>,
