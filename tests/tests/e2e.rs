@@ -22,6 +22,20 @@ fn options(cell: &str, scenario: &str) -> CellOptions {
     }
 }
 
+/// The cells of this file start one at a time: five worlds being built and five sets of nodes
+/// starting at once on a 2-core machine once made a world fall 135 ms behind the wall clock, so
+/// the core faulted on stale robot state (105) before the test began — the right reaction, but
+/// not what these tests are about.
+static STARTING: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
+async fn start(o: CellOptions) -> Result<SilCell, plyfollow_sim::cell::CellError> {
+    let _one_at_a_time = STARTING.lock().await;
+    let cell = SilCell::start(o).await?;
+    // Let this cell's world and nodes settle before the next one starts.
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    Ok(cell)
+}
+
 fn init_logs() {
     let _ = tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
@@ -64,7 +78,7 @@ async fn follower_status(address: &str) -> u16 {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_robot_follows_each_motion_with_the_right_sign_and_the_ply_returns_to_rest() {
     init_logs();
-    let cell = SilCell::start(options("e2e-follow", "follow_demo")).await.unwrap();
+    let cell = start(options("e2e-follow", "follow_demo")).await.unwrap();
     let reference = cell.config.config.core.reference;
     cell.enable(Duration::from_secs(5)).await.unwrap();
     let start = last_tcp(&cell.record());
@@ -108,7 +122,7 @@ async fn the_robot_follows_each_motion_with_the_right_sign_and_the_ply_returns_t
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn when_the_control_node_goes_silent_the_bridge_stops_the_robot() {
     init_logs();
-    let cell = SilCell::start(options("e2e-silent", "step_back")).await.unwrap();
+    let cell = start(options("e2e-silent", "step_back")).await.unwrap();
     let address = cell.config.config.ur.address.clone();
     cell.enable(Duration::from_secs(5)).await.unwrap();
     // The person walks back from 2 s to 4 s: at 3.5 s the robot is moving.
@@ -156,7 +170,7 @@ async fn when_the_control_node_goes_silent_the_bridge_stops_the_robot() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn when_the_bridge_dies_the_followers_watchdog_stops_the_robot() {
     init_logs();
-    let mut cell = SilCell::start(options("e2e-bridge", "step_back")).await.unwrap();
+    let mut cell = start(options("e2e-bridge", "step_back")).await.unwrap();
     let address = cell.config.config.ur.address.clone();
     cell.enable(Duration::from_secs(5)).await.unwrap();
     cell.sleep_until(3.5).await;
@@ -187,7 +201,7 @@ async fn when_the_bridge_dies_the_followers_watchdog_stops_the_robot() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_protective_stop_faults_the_core_and_reset_works_only_after_unlock() {
     init_logs();
-    let cell = SilCell::start(options("e2e-pstop", "stand_still")).await.unwrap();
+    let cell = start(options("e2e-pstop", "stand_still")).await.unwrap();
     cell.enable(Duration::from_secs(5)).await.unwrap();
     cell.inject(Fault::ProtectiveStop, None).await.unwrap();
     cell.wait_for("fault 102 (protective stop)", Duration::from_secs(3), |r| {
@@ -229,7 +243,7 @@ async fn a_protective_stop_faults_the_core_and_reset_works_only_after_unlock() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn set_reference_while_following_moves_the_rest_and_an_operator_stop_latches() {
     init_logs();
-    let cell = SilCell::start(options("e2e-operator", "stand_still")).await.unwrap();
+    let cell = start(options("e2e-operator", "stand_still")).await.unwrap();
     let reference = cell.config.config.core.reference;
     cell.enable(Duration::from_secs(5)).await.unwrap();
     let start = last_tcp(&cell.record());
