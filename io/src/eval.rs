@@ -160,18 +160,17 @@ pub fn check_match(est: &Estimator, model_dir: &Path, prepared_dir: &Path, m: &P
 /// Runs the model over the chosen sets of `split` (rows of the prepared folder `prepared`).
 pub fn evaluate(est: &mut Estimator, prepared: &Path, split: &[SplitRow], opts: &EvalOptions) -> Result<Evaluation, EvalError> {
     let (m, index) = prepare::open(prepared)?;
-    let split_path = Path::new("split.csv");
+    let index_path = prepared.join("index.csv");
     for r in split {
-        let ok = index.get(r.row).is_some_and(|i| i.frame == r.frame);
-        if !ok {
+        let here = index.get(r.row).map(|i| i.frame.as_str());
+        if here != Some(r.frame.as_str()) {
             return Err(DatasetError::Invalid {
-                path: split_path.to_owned(),
+                path: index_path,
                 at: format!("row {}", r.row),
                 problem: format!(
-                    "frame {:?}, but {} has {:?} there: the split belongs to another dataset",
-                    r.frame,
-                    prepared.join("index.csv").display(),
-                    index.get(r.row).map(|i| i.frame.as_str()).unwrap_or("no such row")
+                    "{}, but the split has frame {:?} there: the split belongs to another dataset",
+                    here.map_or_else(|| "no such row".to_owned(), |f| format!("frame {f:?}")),
+                    r.frame
                 ),
             }
             .into());
