@@ -122,13 +122,22 @@ async fn the_robot_follows_each_motion_with_the_right_sign_and_the_ply_returns_t
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn when_the_control_node_goes_silent_the_bridge_stops_the_robot() {
     init_logs();
-    let cell = start(options("e2e-silent", "step_back")).await.unwrap();
+    let cell = start(options("e2e-silent", "follow_demo")).await.unwrap();
     let address = cell.config.config.ur.address.clone();
     cell.enable(Duration::from_secs(5)).await.unwrap();
-    // The person walks back from 2 s to 4 s: at 3.5 s the robot is moving.
-    cell.sleep_until(3.5).await;
+    // The person walks back 0.30 m from 2 s to 6 s: at 4 s the robot is moving at about its
+    // fastest. (Not `step_back`: its 0.30 m in 2 s is faster than the robot's 0.25 m/s, so the
+    // ply stretches towards the envelope's edge — 134 mm of 120 mm measured at 3.5 s — and a
+    // slow machine saw the core fault on it (111) before the bridge could be tested.)
+    cell.sleep_until(4.0).await;
     let speed = cell.record().tcp_speed(0.1).unwrap();
     assert!(speed > 0.03, "the robot should be following the person, moving at {speed} m/s");
+    let before = cell.record().last_status().cloned().unwrap();
+    assert_eq!(
+        before.mode, "following",
+        "the core must be following before the test starts ({})",
+        before.status
+    );
     // Its commands stop; it stays alive (its liveliness token too), so only the last command's
     // validity can stop the robot.
     let silent_at = cell.now_s();
@@ -170,12 +179,19 @@ async fn when_the_control_node_goes_silent_the_bridge_stops_the_robot() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn when_the_bridge_dies_the_followers_watchdog_stops_the_robot() {
     init_logs();
-    let mut cell = start(options("e2e-bridge", "step_back")).await.unwrap();
+    let mut cell = start(options("e2e-bridge", "follow_demo")).await.unwrap();
     let address = cell.config.config.ur.address.clone();
     cell.enable(Duration::from_secs(5)).await.unwrap();
-    cell.sleep_until(3.5).await;
+    // As above: mid-way through follow_demo's step back (2–6 s), the robot moving.
+    cell.sleep_until(4.0).await;
     let speed = cell.record().tcp_speed(0.1).unwrap();
     assert!(speed > 0.03, "the robot should be following the person, moving at {speed} m/s");
+    let before = cell.record().last_status().cloned().unwrap();
+    assert_eq!(
+        before.mode, "following",
+        "the core must be following before the test starts ({})",
+        before.status
+    );
     let died_at = cell.now_s();
     cell.kill_bridge();
     let timeout_s = f64::from(cell.config.config.ur.command_timeout_ms) * 1e-3;
