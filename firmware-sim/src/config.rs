@@ -202,6 +202,10 @@ pub struct DatasetSection {
     pub settle_speed_m_s: f64,
     /// Whether the person's body is drawn (the paper's rig holds the ply with a frame, not a person).
     pub body_visible: bool,
+    /// Each frame's floor is `world.floor_z_m` plus a seeded uniform offset in ±this, metres.
+    /// With one floor height a CNN learns the floor's distance as a cue for z, and reads a
+    /// robot that has lifted (the floor further away) as a ply pushed down.
+    pub floor_z_jitter_m: f64,
     /// Worker threads (0 = one per core).
     pub threads: usize,
 }
@@ -218,6 +222,7 @@ impl Default for DatasetSection {
             settle_max_s: 1.0,
             settle_speed_m_s: 0.002,
             body_visible: false,
+            floor_z_jitter_m: 0.20,
             threads: 0,
         }
     }
@@ -404,6 +409,7 @@ impl SimConfig {
             ("dataset.move_time_s", d.move_time_s, 0.0, 10.0),
             ("dataset.settle_max_s", d.settle_max_s, 0.0, 60.0),
             ("dataset.settle_speed_m_s", d.settle_speed_m_s, 1e-6, 1.0),
+            ("dataset.floor_z_jitter_m", d.floor_z_jitter_m, 0.0, 0.5),
         ] {
             if !(v.is_finite() && v >= lo && v <= hi) {
                 return Err(invalid(key, format!("{v} must be in [{lo}, {hi}]")));

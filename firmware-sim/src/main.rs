@@ -111,6 +111,10 @@ enum Command {
         /// the demo (overrides dataset.body_visible).
         #[arg(long)]
         body_visible: Option<bool>,
+        /// Each frame's floor height varies by a uniform offset in ±this, metres (overrides
+        /// dataset.floor_z_jitter_m; 0: one floor height, which a CNN learns as a z cue).
+        #[arg(long)]
+        floor_jitter_m: Option<f64>,
         /// Seed of the pose sample and the sensor noise (overrides seed).
         #[arg(long)]
         seed: Option<u64>,
@@ -247,6 +251,7 @@ fn run(cli: Cli) -> Result<()> {
             grasps,
             threads,
             body_visible,
+            floor_jitter_m,
             seed,
             quiet,
         } => {
@@ -254,6 +259,9 @@ fn run(cli: Cli) -> Result<()> {
             let mut file = cfg.config.clone();
             if let Some(b) = body_visible {
                 file.dataset.body_visible = b;
+            }
+            if let Some(j) = floor_jitter_m {
+                file.dataset.floor_z_jitter_m = j;
             }
             if let Some(s) = seed {
                 file.seed = s;

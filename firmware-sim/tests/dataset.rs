@@ -14,7 +14,12 @@ use plyfollow_sim::dataset::grid::AxisRange;
 use plyfollow_sim::dataset::{self, DatasetError, RunOptions};
 
 fn tiny(threads: usize) -> Resolved {
+    tiny_with(threads, 0.2)
+}
+
+fn tiny_with(threads: usize, floor_jitter_m: f64) -> Resolved {
     common::with(|c| {
+        c.dataset.floor_z_jitter_m = floor_jitter_m;
         c.camera.preset = "nfov_2x2binned".into();
         let d = &mut c.dataset;
         d.grid.x = AxisRange::symmetric(0.03, 0.06); // 2 values
@@ -136,6 +141,53 @@ fn resuming_with_other_settings_is_refused_naming_the_key() {
     let e = dataset::generate(&other, &dir, RunOptions::default()).unwrap_err();
     assert!(matches!(&e, DatasetError::Mismatch { key, .. } if key == "poses.shots"), "{e}");
     assert!(e.to_string().contains("dataset.toml"), "{e}");
+}
+
+/// The median depth (mm) of the pixels beyond 1.1 m: the floor (the ply is nearer).
+fn floor_depth_mm(path: &Path) -> f64 {
+    let img = DepthImage::read_png(path).unwrap();
+    let mut far: Vec<u16> = img.data.iter().copied().filter(|&d| d > 1100).collect();
+    assert!(far.len() > 1000, "{} shows the floor ({} far pixels)", path.display(), far.len());
+    far.sort_unstable();
+    f64::from(far[far.len() / 2])
+}
+
+#[test]
+fn the_floor_height_varies_per_frame_when_asked_and_is_recorded() {
+    let fixed = tempdir("floor-fixed");
+    dataset::generate(&tiny_with(2, 0.0), &fixed, RunOptions::default()).unwrap();
+    let jittered = tempdir("floor-jittered");
+    dataset::generate(&tiny(2), &jittered, RunOptions::default()).unwrap();
+    let rows = dataset::read_labels(&fixed).unwrap();
+    assert_eq!(rows, dataset::read_labels(&jittered).unwrap(), "the same poses and labels");
+    // Two shots of one pose: the same floor without jitter (noise only), different floors with.
+    let (mut same, mut moved) = (0, 0);
+    for pair in rows.chunks(2) {
+        let d = |dir: &Path| (floor_depth_mm(&dir.join(&pair[0].frame)) - floor_depth_mm(&dir.join(&pair[1].frame))).abs();
+        assert!(
+            d(&fixed) < 5.0,
+            "without jitter the floor stays put: {} mm between shots",
+            d(&fixed)
+        );
+        same += 1;
+        if d(&jittered) > 10.0 {
+            moved += 1;
+        }
+    }
+    assert!(
+        moved * 4 >= same * 3,
+        "with ±0.2 m the floor moved between shots in only {moved} of {same} poses"
+    );
+    let man = |dir: &Path| -> dataset::DatasetManifest { toml::from_str(&fs::read_to_string(dir.join("dataset.toml")).unwrap()).unwrap() };
+    assert_eq!(man(&fixed).acquisition.floor_z_jitter_m, 0.0);
+    assert_eq!(man(&jittered).acquisition.floor_z_jitter_m, 0.2);
+    // A manifest from before the key existed still reads (as one floor height).
+    let old = fs::read_to_string(fixed.join("dataset.toml"))
+        .unwrap()
+        .replace("floor_z_jitter_m = 0.0\n", "");
+    assert!(!old.contains("floor_z_jitter_m"));
+    let old: dataset::DatasetManifest = toml::from_str(&old).unwrap();
+    assert_eq!(old.acquisition.floor_z_jitter_m, 0.0);
 }
 
 fn tempdir(name: &str) -> std::path::PathBuf {

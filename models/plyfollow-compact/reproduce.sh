@@ -11,9 +11,10 @@ bin=target/release
 
 # 1. The synthetic dataset: the paper's prepreg ply, its grid (±0.105 m by 0.03 m, ±20° by 5°),
 #    its nine grasp configurations; 7.5 % of the 41472 poses per grasp sampled (seeded), one
-#    shot per pose, the person's body drawn as in the demo. 27 990 frames.
+#    shot per pose, the person's body drawn as in the demo, each frame's floor at a random
+#    height within ±0.20 m (so the CNN cannot read z off the floor's distance). 27 990 frames.
 "$bin/plyfollow-sim" dataset --config config/sim.toml --out "$work/data" \
-    --fraction 0.075 --shots 1 --body-visible true
+    --fraction 0.075 --shots 1 --body-visible true --floor-jitter-m 0.2
 # 2. The paper's split by label: g2, g6 and g7 left out (the unused-grasp set; one per spacing
 #    and per offset of Fig. 6), 1/5 of the rest for testing, member k validating on part k.
 "$bin/plyfollow" dataset split "$work/data" --grasps g1,g3,g4,g5,g8,g9 --seed 1

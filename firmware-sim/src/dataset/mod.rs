@@ -36,6 +36,14 @@ use crate::ply::{GraspConfig, Material, Ply, PlyConfig, PlyError};
 use crate::world::{floor_mesh, mix, scene};
 use grid::PoseGrid;
 
+/// The random stream of the floor's height (mixed with a frame's seed).
+const FLOOR_STREAM: u64 = 0xF100_0F10_0000_0001;
+
+/// `u` mapped to [0, 1).
+fn unit_interval(u: u64) -> f64 {
+    (u >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+}
+
 /// Version of the dataset layout this code writes.
 pub const FORMAT_VERSION: u32 = 1;
 
@@ -167,6 +175,10 @@ pub struct AcquisitionRecord {
     pub body_visible: bool,
     /// Floor height in the base frame, m.
     pub floor_z_m: f64,
+    /// Each frame's floor is at `floor_z_m` plus a uniform offset in ±this, m, drawn from the
+    /// frame's seed (absent in datasets made before it existed: 0, one floor height).
+    #[serde(default)]
+    pub floor_z_jitter_m: f64,
 }
 
 /// `dataset.toml`.
@@ -284,6 +296,7 @@ pub fn manifest(cfg: &Resolved) -> Result<DatasetManifest, DatasetError> {
             chunk_poses: d.chunk_poses,
             body_visible: d.body_visible,
             floor_z_m: cfg.config.world.floor_z_m,
+            floor_z_jitter_m: d.floor_z_jitter_m,
         },
     })
 }
@@ -435,7 +448,6 @@ struct Worker<'a> {
     man: &'a DatasetManifest,
     renderer: Renderer,
     image: DepthImage,
-    floor: OwnedMesh,
     h_w: Isometry3<f64>,
     flange_to_r_inv: Isometry3<f64>,
 }
@@ -454,7 +466,6 @@ impl<'a> Worker<'a> {
             man,
             renderer,
             image,
-            floor: floor_mesh(cfg.config.world.floor_z_m, cfg.config.world.floor_reflectivity),
             h_w: tcp0 * cfg.flange_to_r * cfg.rest.to_pose(),
             flange_to_r_inv: cfg.flange_to_r.inverse(),
         })
@@ -486,7 +497,7 @@ impl<'a> Worker<'a> {
             ..self.cfg.config.world.body
         };
         let hands = grasp.hands_w(self.cfg.material.width_m, &self.h_w);
-        let body = body_cfg.meshes(&self.h_w, hands, self.cfg.config.world.floor_z_m);
+        let world = &self.cfg.config.world;
         let mut lines = String::new();
         for (k, &pose) in unit.poses.iter().enumerate() {
             let def = grid.deformation(pose, &rest);
@@ -506,7 +517,10 @@ impl<'a> Worker<'a> {
             let camera = r_w * self.flange_to_r_inv * self.cfg.flange_to_camera;
             for shot in 0..d.shots as usize {
                 let seed = mix(gseed, (pose * d.shots as usize + shot) as u64);
-                let meshes = scene(&ply, &self.floor, &body);
+                let floor_z = world.floor_z_m + d.floor_z_jitter_m * (2.0 * unit_interval(mix(seed, FLOOR_STREAM)) - 1.0);
+                let floor: OwnedMesh = floor_mesh(floor_z, world.floor_reflectivity);
+                let body = body_cfg.meshes(&self.h_w, hands, floor_z);
+                let meshes = scene(&ply, &floor, &body);
                 self.renderer
                     .render(&camera, &meshes, &self.cfg.config.camera.sensor, seed, &mut self.image)
                     .map_err(|source| DatasetError::Camera {

@@ -214,11 +214,7 @@ fn acquire(a: AcquireArgs) -> anyhow::Result<ExitCode> {
         flange_to_r: loaded.config.core.flange_to_r,
         ..AcquireSettings::default()
     };
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .context("starting the async runtime")?;
+    let rt = crate::runtime(2)?;
     rt.block_on(async move {
         let keys = loaded.keys.clone();
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);

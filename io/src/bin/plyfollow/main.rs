@@ -60,6 +60,16 @@ enum Command {
     Dataset(dataset::DatasetCmd),
 }
 
+/// The async runtime of a subcommand: `workers` threads (the nodes' own threads are separate).
+fn runtime(workers: usize) -> anyhow::Result<tokio::runtime::Runtime> {
+    use anyhow::Context as _;
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(workers)
+        .enable_all()
+        .build()
+        .context("starting the async runtime")
+}
+
 fn main() -> std::process::ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(

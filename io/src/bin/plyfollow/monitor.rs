@@ -7,7 +7,6 @@ use std::process::ExitCode;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use anyhow::Context;
 use plyfollow_io::clock::wall_us;
 use plyfollow_io::{ControlStatus, Estimate, Keys, PerceptionStatus, RobotState, TwistCommand, ZenohArgs};
 
@@ -246,11 +245,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     {
         anyhow::bail!("--once {s}: must be zero or more seconds");
     }
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .enable_all()
-        .build()
-        .context("starting the async runtime")?;
+    let rt = crate::runtime(1)?;
     rt.block_on(async move {
         let session = args.zenoh.open().await?;
         let view = Arc::new(Mutex::new(View::default()));

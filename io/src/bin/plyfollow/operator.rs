@@ -4,7 +4,6 @@
 use std::process::ExitCode;
 use std::time::Duration;
 
-use anyhow::Context;
 use plyfollow_core::Deformation;
 use plyfollow_io::{ControlStatus, Keys, OperatorCommand, ZenohArgs};
 
@@ -71,11 +70,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     if !(args.wait.is_finite() && args.wait >= 0.0) {
         anyhow::bail!("--wait {}: must be zero or more seconds", args.wait);
     }
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .enable_all()
-        .build()
-        .context("starting the async runtime")?;
+    let rt = crate::runtime(1)?;
     rt.block_on(async move {
         let session = args.zenoh.open().await?;
         let status = session

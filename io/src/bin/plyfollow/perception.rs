@@ -62,11 +62,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         Some(s) => anyhow::bail!("--duration {s}: must be a positive number of seconds"),
         None => None,
     };
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .enable_all()
-        .build()
-        .context("starting the async runtime")?;
+    let rt = crate::runtime(1)?;
     rt.block_on(async move {
         let session = args.zenoh.open().await?;
         let node = PerceptionNode::start(&session, &keys, est, options).await?;

@@ -80,11 +80,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     } else {
         None
     };
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .context("starting the async runtime")?;
+    let rt = crate::runtime(2)?;
     rt.block_on(async move {
         let keys = loaded.keys.clone();
         let mut sessions = Vec::new();
