@@ -10,7 +10,7 @@ use plyfollow_io::ZenohArgs;
 use plyfollow_sim::cell::{CellOptions, EstimatorChoice, SilCell, free_port, shipped_config};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn with_the_shipped_model_the_robot_follows_a_step_back_and_the_ply_returns_to_rest() {
+async fn with_the_shipped_model_the_robot_follows_each_motion_and_the_ply_returns_to_rest() {
     let _ = tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
         .with_test_writer()
@@ -28,28 +28,44 @@ async fn with_the_shipped_model_the_robot_follows_a_step_back_and_the_ply_return
     let reference = cell.config.config.core.reference;
     cell.enable(Duration::from_secs(10)).await.unwrap();
     let start = cell.record().tcp.last().unwrap().1;
-    // follow_demo begins with a step back of +0.30 m on y from 2 s to 6 s (at most 0.11 m/s,
-    // within the robot's 0.25 m/s), then the person stands until 10 s. (`step_back` walks the
-    // same 0.30 m in 2 s, faster than the speed limit: the ply leaves the envelope and the core
-    // faults, as it should.)
-    cell.sleep_until(9.8).await;
-    {
+    // follow_demo: step back +0.30 m y (2–6 s, at most 0.11 m/s, within the robot's 0.25 m/s),
+    // sideways +0.20 m x (10–13 s), lift +0.10 m z (17–19 s), turn +15° rz (23–25 s), each
+    // followed by a 4 s pause. (`step_back` walks the same 0.30 m in 2 s, faster than the speed
+    // limit: the ply leaves the envelope and the core faults, as it should.) The lift is the
+    // check that a model which reads z off the floor's distance fails: the robot rises, the
+    // floor moves away, and such a model saw the ply as back at rest 53 mm too early.
+    let checks: [(f64, &str, usize, f64); 4] = [
+        (9.8, "step back", 1, 0.30),
+        (16.8, "sideways", 0, 0.20),
+        (22.8, "lift", 2, 0.10),
+        (28.8, "turn", 5, 15f64.to_radians()),
+    ];
+    for (t, what, axis, by) in checks {
+        cell.sleep_until(t).await;
         let r = cell.record();
         let d = r.mean_truth(0.5).unwrap();
         let e = d.minus(&reference).to_array();
+        eprintln!(
+            "after the {what}: ply − rest x {:+.1} y {:+.1} z {:+.1} mm, ry {:+.2}° rz {:+.2}°",
+            e[0] * 1e3,
+            e[1] * 1e3,
+            e[2] * 1e3,
+            e[3].to_degrees(),
+            e[4].to_degrees()
+        );
         assert!(
             e[..3].iter().all(|v| v.abs() <= 0.02) && e[3..].iter().all(|v| v.abs() <= 3f64.to_radians()),
-            "the true deformation {d:?} is not within 2 cm / 3° of the reference {reference:?} (errors {e:?})"
+            "after the {what}: the true deformation {d:?} is not within 2 cm / 3° of the reference {reference:?} (errors {e:?})"
         );
-        let moved = r.tcp.last().unwrap().1[1] - start[1];
+        let moved = r.tcp.last().unwrap().1[axis] - start[axis];
         assert!(
-            moved > 0.2 && moved < 0.4,
-            "the TCP moved {moved:+.3} m on y; the person stepped back 0.30 m (+y)"
+            moved > 0.6 * by && moved < 1.4 * by,
+            "after the {what}: the TCP moved {moved:+.3} along base axis {axis}, the person {by:+.3} (right sign, about as far)"
         );
         let s = r.last_status().unwrap();
-        assert_eq!(s.mode, "following", "{s:?}");
+        assert_eq!(s.mode, "following", "after the {what}: {s:?}");
         // The CNN really was in the loop: estimates came at about the camera's rate.
-        assert!(r.estimates.len() > 150, "{} estimates in 9.8 s", r.estimates.len());
+        assert!(r.estimates.len() as f64 > 15.0 * t, "{} estimates in {t} s", r.estimates.len());
     }
     cell.shutdown().await.unwrap();
 }
