@@ -141,3 +141,59 @@ impl Drop for UrRig {
         }
     }
 }
+
+/// One check of the `follow_demo` scenario: at `at_s` (in the pause after a move) the ply is
+/// back at rest and the TCP has moved about `by` along base axis `axis` (0, 1, 2: x, y, z;
+/// 5: rz).
+#[derive(Debug, Clone, Copy)]
+pub struct DemoCheck {
+    /// Scenario time of the check, s.
+    pub at_s: f64,
+    /// The move, in words.
+    pub what: &'static str,
+    /// The TCP axis (`[x, y, z, rx, ry, rz]`).
+    pub axis: usize,
+    /// How far the person moved along it (m or rad).
+    pub by: f64,
+}
+
+/// `follow_demo`: step back +0.30 m y (2–6 s), sideways +0.20 m x (10–13 s), lift +0.10 m z
+/// (17–19 s), turn +15° rz (23–25 s), each followed by a 4 s pause; checked 0.2 s before each
+/// pause ends.
+pub const FOLLOW_DEMO_CHECKS: [DemoCheck; 4] = [
+    DemoCheck {
+        at_s: 9.8,
+        what: "step back",
+        axis: 1,
+        by: 0.30,
+    },
+    DemoCheck {
+        at_s: 16.8,
+        what: "sideways",
+        axis: 0,
+        by: 0.20,
+    },
+    DemoCheck {
+        at_s: 22.8,
+        what: "lift",
+        axis: 2,
+        by: 0.10,
+    },
+    DemoCheck {
+        at_s: 28.8,
+        what: "turn",
+        axis: 5,
+        by: std::f64::consts::PI / 12.0,
+    },
+];
+
+/// `d − reference` as `[x, y, z, ry, rz]`.
+pub fn err_of(d: plyfollow_core::Deformation, reference: plyfollow_core::Deformation) -> [f64; 5] {
+    d.minus(&reference).to_array()
+}
+
+/// Whether `d` is within 2 cm / 3° of `reference` (the demo issue's tracking bound).
+pub fn within_rest(d: plyfollow_core::Deformation, reference: plyfollow_core::Deformation) -> bool {
+    let e = err_of(d, reference);
+    e[..3].iter().all(|v| v.abs() <= 0.02) && e[3..].iter().all(|v| v.abs() <= 3f64.to_radians())
+}

@@ -10,6 +10,7 @@ use plyfollow_core::Deformation;
 use plyfollow_io::{OperatorCommand, ZenohArgs};
 use plyfollow_sim::cell::{CellOptions, Record, SilCell, free_port, shipped_config};
 use plyfollow_sim::ur::Fault;
+use plyfollow_tests::{DemoCheck, FOLLOW_DEMO_CHECKS, err_of, within_rest};
 use tokio_modbus::client::Reader;
 
 fn options(cell: &str, scenario: &str) -> CellOptions {
@@ -43,15 +44,6 @@ fn init_logs() {
         .try_init();
 }
 
-fn err_of(d: Deformation, reference: Deformation) -> [f64; 5] {
-    d.minus(&reference).to_array()
-}
-
-fn within_rest(d: Deformation, reference: Deformation) -> bool {
-    let e = err_of(d, reference);
-    e[..3].iter().all(|v| v.abs() <= 0.02) && e[3..].iter().all(|v| v.abs() <= 3f64.to_radians())
-}
-
 /// The first instant after which the true TCP position stayed still (`sim/truth`, 30 Hz).
 fn came_to_rest_at(r: &Record) -> f64 {
     let mut t = r.tcp.last().unwrap().0;
@@ -82,15 +74,7 @@ async fn the_robot_follows_each_motion_with_the_right_sign_and_the_ply_returns_t
     let reference = cell.config.config.core.reference;
     cell.enable(Duration::from_secs(5)).await.unwrap();
     let start = last_tcp(&cell.record());
-    // follow_demo: step back +0.30 y (2–6 s), sideways +0.20 x (10–13 s), lift +0.10 z
-    // (17–19 s), turn +15° rz (23–25 s), each followed by a 4 s pause.
-    let checks: [(f64, &str, usize, f64); 4] = [
-        (9.8, "step back", 1, 0.30),
-        (16.8, "sideways", 0, 0.20),
-        (22.8, "lift", 2, 0.10),
-        (28.8, "turn", 5, 15f64.to_radians()),
-    ];
-    for (t, what, axis, by) in checks {
+    for DemoCheck { at_s: t, what, axis, by } in FOLLOW_DEMO_CHECKS {
         cell.sleep_until(t).await;
         let r = cell.record();
         let d = r.mean_truth(0.5).unwrap();

@@ -8,6 +8,7 @@ use std::time::Duration;
 
 use plyfollow_io::ZenohArgs;
 use plyfollow_sim::cell::{CellOptions, EstimatorChoice, SilCell, free_port, shipped_config};
+use plyfollow_tests::{DemoCheck, FOLLOW_DEMO_CHECKS, err_of, within_rest};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn with_the_shipped_model_the_robot_follows_each_motion_and_the_ply_returns_to_rest() {
@@ -28,23 +29,16 @@ async fn with_the_shipped_model_the_robot_follows_each_motion_and_the_ply_return
     let reference = cell.config.config.core.reference;
     cell.enable(Duration::from_secs(10)).await.unwrap();
     let start = cell.record().tcp.last().unwrap().1;
-    // follow_demo: step back +0.30 m y (2–6 s, at most 0.11 m/s, within the robot's 0.25 m/s),
-    // sideways +0.20 m x (10–13 s), lift +0.10 m z (17–19 s), turn +15° rz (23–25 s), each
-    // followed by a 4 s pause. (`step_back` walks the same 0.30 m in 2 s, faster than the speed
-    // limit: the ply leaves the envelope and the core faults, as it should.) The lift is the
-    // check that a model which reads z off the floor's distance fails: the robot rises, the
-    // floor moves away, and such a model saw the ply as back at rest 53 mm too early.
-    let checks: [(f64, &str, usize, f64); 4] = [
-        (9.8, "step back", 1, 0.30),
-        (16.8, "sideways", 0, 0.20),
-        (22.8, "lift", 2, 0.10),
-        (28.8, "turn", 5, 15f64.to_radians()),
-    ];
-    for (t, what, axis, by) in checks {
+    // follow_demo (FOLLOW_DEMO_CHECKS): step back, sideways, lift, turn. (`step_back` walks
+    // 0.30 m in 2 s, faster than the speed limit: the ply leaves the envelope and the core
+    // faults, as it should.) The lift is the check that a model which reads z off the floor's
+    // distance fails: the robot rises, the floor moves away, and such a model saw the ply as
+    // back at rest 53 mm too early.
+    for DemoCheck { at_s: t, what, axis, by } in FOLLOW_DEMO_CHECKS {
         cell.sleep_until(t).await;
         let r = cell.record();
         let d = r.mean_truth(0.5).unwrap();
-        let e = d.minus(&reference).to_array();
+        let e = err_of(d, reference);
         eprintln!(
             "after the {what}: ply − rest x {:+.1} y {:+.1} z {:+.1} mm, ry {:+.2}° rz {:+.2}°",
             e[0] * 1e3,
@@ -54,7 +48,7 @@ async fn with_the_shipped_model_the_robot_follows_each_motion_and_the_ply_return
             e[4].to_degrees()
         );
         assert!(
-            e[..3].iter().all(|v| v.abs() <= 0.02) && e[3..].iter().all(|v| v.abs() <= 3f64.to_radians()),
+            within_rest(d, reference),
             "after the {what}: the true deformation {d:?} is not within 2 cm / 3° of the reference {reference:?} (errors {e:?})"
         );
         let moved = r.tcp.last().unwrap().1[axis] - start[axis];
