@@ -197,3 +197,12 @@ pub fn within_rest(d: plyfollow_core::Deformation, reference: plyfollow_core::De
     let e = err_of(d, reference);
     e[..3].iter().all(|v| v.abs() <= 0.02) && e[3..].iter().all(|v| v.abs() <= 3f64.to_radians())
 }
+
+/// Logs of the nodes under test into the test's output (`RUST_LOG`, default `warn`); once per
+/// test binary, later calls do nothing.
+pub fn init_logs() {
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
+        .with_test_writer()
+        .try_init();
+}

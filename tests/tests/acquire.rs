@@ -52,10 +52,7 @@ fn close(a: Deformation, b: Deformation) -> bool {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_interrupted_acquisition_resumes_and_labels_the_poses_the_robot_reached() {
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
-        .with_test_writer()
-        .try_init();
+    plyfollow_tests::init_logs();
     let port = free_port().unwrap();
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let mut cell = SilCell::start(CellOptions {

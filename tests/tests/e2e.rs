@@ -10,7 +10,7 @@ use plyfollow_core::Deformation;
 use plyfollow_io::{OperatorCommand, ZenohArgs};
 use plyfollow_sim::cell::{CellOptions, Record, SilCell, free_port, shipped_config};
 use plyfollow_sim::ur::Fault;
-use plyfollow_tests::{DemoCheck, FOLLOW_DEMO_CHECKS, err_of, within_rest};
+use plyfollow_tests::{DemoCheck, FOLLOW_DEMO_CHECKS, err_of, init_logs, within_rest};
 use tokio_modbus::client::Reader;
 
 fn options(cell: &str, scenario: &str) -> CellOptions {
@@ -37,11 +37,24 @@ async fn start(o: CellOptions) -> Result<SilCell, plyfollow_sim::cell::CellError
     Ok(cell)
 }
 
-fn init_logs() {
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
-        .with_test_writer()
-        .try_init();
+/// Enables a `follow_demo` cell and waits until 4 s, mid-way through the person's 0.30 m step
+/// back (2–6 s), when the robot moves at about its fastest; checks that it moves and that the
+/// core is following, and returns the TCP's speed (m/s). (Not `step_back`: its 0.30 m in 2 s
+/// is faster than the robot's 0.25 m/s, so the ply stretches towards the envelope's edge — 134
+/// mm of 120 mm measured at 3.5 s — and a slow machine saw the core fault on it (111) before
+/// the failure under test was injected.)
+async fn follow_into_the_step_back(cell: &SilCell) -> f64 {
+    cell.enable(Duration::from_secs(5)).await.unwrap();
+    cell.sleep_until(4.0).await;
+    let speed = cell.record().tcp_speed(0.1).unwrap();
+    assert!(speed > 0.03, "the robot should be following the person, moving at {speed} m/s");
+    let before = cell.record().last_status().cloned().unwrap();
+    assert_eq!(
+        before.mode, "following",
+        "the core must be following before the test starts ({})",
+        before.status
+    );
+    speed
 }
 
 /// The first instant after which the true TCP position stayed still (`sim/truth`, 30 Hz).
@@ -108,20 +121,7 @@ async fn when_the_control_node_goes_silent_the_bridge_stops_the_robot() {
     init_logs();
     let cell = start(options("e2e-silent", "follow_demo")).await.unwrap();
     let address = cell.config.config.ur.address.clone();
-    cell.enable(Duration::from_secs(5)).await.unwrap();
-    // The person walks back 0.30 m from 2 s to 6 s: at 4 s the robot is moving at about its
-    // fastest. (Not `step_back`: its 0.30 m in 2 s is faster than the robot's 0.25 m/s, so the
-    // ply stretches towards the envelope's edge — 134 mm of 120 mm measured at 3.5 s — and a
-    // slow machine saw the core fault on it (111) before the bridge could be tested.)
-    cell.sleep_until(4.0).await;
-    let speed = cell.record().tcp_speed(0.1).unwrap();
-    assert!(speed > 0.03, "the robot should be following the person, moving at {speed} m/s");
-    let before = cell.record().last_status().cloned().unwrap();
-    assert_eq!(
-        before.mode, "following",
-        "the core must be following before the test starts ({})",
-        before.status
-    );
+    let speed = follow_into_the_step_back(&cell).await;
     // Its commands stop; it stays alive (its liveliness token too), so only the last command's
     // validity can stop the robot.
     let silent_at = cell.now_s();
@@ -165,17 +165,7 @@ async fn when_the_bridge_dies_the_followers_watchdog_stops_the_robot() {
     init_logs();
     let mut cell = start(options("e2e-bridge", "follow_demo")).await.unwrap();
     let address = cell.config.config.ur.address.clone();
-    cell.enable(Duration::from_secs(5)).await.unwrap();
-    // As above: mid-way through follow_demo's step back (2–6 s), the robot moving.
-    cell.sleep_until(4.0).await;
-    let speed = cell.record().tcp_speed(0.1).unwrap();
-    assert!(speed > 0.03, "the robot should be following the person, moving at {speed} m/s");
-    let before = cell.record().last_status().cloned().unwrap();
-    assert_eq!(
-        before.mode, "following",
-        "the core must be following before the test starts ({})",
-        before.status
-    );
+    let speed = follow_into_the_step_back(&cell).await;
     let died_at = cell.now_s();
     cell.kill_bridge();
     let timeout_s = f64::from(cell.config.config.ur.command_timeout_ms) * 1e-3;

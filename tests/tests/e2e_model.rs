@@ -8,14 +8,11 @@ use std::time::Duration;
 
 use plyfollow_io::ZenohArgs;
 use plyfollow_sim::cell::{CellOptions, EstimatorChoice, SilCell, free_port, shipped_config};
-use plyfollow_tests::{DemoCheck, FOLLOW_DEMO_CHECKS, err_of, within_rest};
+use plyfollow_tests::{DemoCheck, FOLLOW_DEMO_CHECKS, err_of, init_logs, within_rest};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn with_the_shipped_model_the_robot_follows_each_motion_and_the_ply_returns_to_rest() {
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
-        .with_test_writer()
-        .try_init();
+    init_logs();
     let port = free_port().unwrap();
     let cell = SilCell::start(CellOptions {
         scenario: Some("follow_demo".into()),
