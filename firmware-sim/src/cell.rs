@@ -143,6 +143,60 @@ pub struct Record {
     /// The control loop's timing over the whole run (from the node's stop report; set by
     /// [`SilCell::shutdown`]).
     pub control_loop: Option<plyfollow_io::LoopStats>,
+    /// How `robot/state` reached the recorder: gaps between the bridge's polls and delays from
+    /// a poll to its receipt.
+    pub robot_timing: Delivery,
+    /// How `control/command` reached the recorder: gaps between ticks and delays from a tick to
+    /// its receipt.
+    pub command_timing: Delivery,
+}
+
+/// The worst timing of one stream seen by the recorder, in scenario seconds: the longest gap
+/// between consecutive messages' own stamps (the sender stalled) and the longest delay from a
+/// stamp to its receipt (the way there stalled). Failure messages print it, so a stall names
+/// where it happened.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Delivery {
+    /// Messages seen.
+    pub count: u64,
+    /// The last stamp seen, s.
+    pub last_s: Option<f64>,
+    /// The longest gap between two consecutive stamps, s, and the stamp ending it.
+    pub max_gap: (f64, f64),
+    /// The longest delay from stamp to receipt, s, and the stamp it had.
+    pub max_delay: (f64, f64),
+}
+
+impl Delivery {
+    /// Records a message stamped `at_s` and received at `recv_s`.
+    pub fn seen(&mut self, at_s: f64, recv_s: f64) {
+        if let Some(last) = self.last_s {
+            let gap = at_s - last;
+            if gap > self.max_gap.0 {
+                self.max_gap = (gap, at_s);
+            }
+        }
+        let delay = recv_s - at_s;
+        if delay > self.max_delay.0 {
+            self.max_delay = (delay, at_s);
+        }
+        self.last_s = Some(at_s);
+        self.count += 1;
+    }
+}
+
+impl std::fmt::Display for Delivery {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} seen, longest gap {:.1} ms (ending at {:.3} s), longest delay {:.1} ms (stamped {:.3} s)",
+            self.count,
+            self.max_gap.0 * 1e3,
+            self.max_gap.1,
+            self.max_delay.0 * 1e3,
+            self.max_delay.1
+        )
+    }
 }
 
 impl Record {
@@ -153,6 +207,11 @@ impl Record {
     /// The last control status.
     pub fn last_status(&self) -> Option<&ControlStatus> {
         self.statuses.last().map(|s| &s.1)
+    }
+
+    /// Both streams' worst timing in words (for failure messages).
+    pub fn timing(&self) -> String {
+        format!("robot/state: {}; control/command: {}", self.robot_timing, self.command_timing)
     }
 
     /// The last robot state.
@@ -583,10 +642,12 @@ async fn start_recorder(
         session
             .declare_subscriber(keys.control_command())
             .callback(move |s| {
+                let now = wall_us();
                 let mut r = lock(&r);
                 match serde_json::from_slice::<TwistCommand>(&s.payload().to_bytes()) {
                     Ok(c) => {
-                        let at = r.t(c.stamp_us);
+                        let (at, recv) = (r.t(c.stamp_us), r.t(now));
+                        r.command_timing.seen(at, recv);
                         r.commands.push((at, c));
                     }
                     Err(_) => r.malformed += 1,
@@ -617,10 +678,12 @@ async fn start_recorder(
         session
             .declare_subscriber(keys.robot_state())
             .callback(move |s| {
+                let now = wall_us();
                 let mut r = lock(&r);
                 match serde_json::from_slice::<RobotState>(&s.payload().to_bytes()) {
                     Ok(c) => {
-                        let at = r.t(c.stamp_us);
+                        let (at, recv) = (r.t(c.stamp_us), r.t(now));
+                        r.robot_timing.seen(at, recv);
                         if r.robot.len() >= 2000 {
                             r.robot.drain(..1000);
                         }

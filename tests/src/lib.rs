@@ -206,3 +206,110 @@ pub fn init_logs() {
         .with_test_writer()
         .try_init();
 }
+
+/// A wake-up this late (of a thread sleeping [`FreezeWatch`]'s 5 ms) means the whole machine
+/// stopped: half the core's 100 ms robot-state timeout.
+pub const FREEZE: Duration = Duration::from_millis(50);
+
+/// Watches for the machine itself stopping: a thread (under `SCHED_FIFO` 90 where allowed, so
+/// above every node, the control loop's 50 included) sleeps 5 ms at a time and keeps the worst
+/// lateness of its wake-ups. Nothing of plyfollow runs above it, so a late wake-up of
+/// [`FREEZE`] or more says the machine (its virtual CPUs) stopped, not a node.
+///
+/// Why it exists: on the 2-vCPU VM of BENCHMARKS.md the whole machine sometimes stops for
+/// ~90–160 ms while mostly idle. Measured on 2026-12-15: a separate process at `SCHED_FIFO` 90
+/// sleeping 20 ms woke 91 ms late at the same instant the simulated world fell 103 ms behind
+/// the wall clock and the control loop (itself at `SCHED_FIFO` 50) saw no robot state for
+/// 100 ms (fault 105) — every thread of every process stopped at once.
+pub struct FreezeWatch {
+    stop: Arc<AtomicBool>,
+    handle: Option<JoinHandle<(Duration, f64)>>,
+    realtime: bool,
+}
+
+impl FreezeWatch {
+    /// Starts watching.
+    pub fn start() -> FreezeWatch {
+        let stop = Arc::new(AtomicBool::new(false));
+        let (s, (tx, rx)) = (stop.clone(), std::sync::mpsc::channel());
+        let handle = std::thread::Builder::new()
+            .name("freeze-watch".into())
+            .spawn(move || {
+                let _ = tx.send(plyfollow_io::sched::realtime_current_thread(90).is_ok());
+                let (start, nap) = (Instant::now(), Duration::from_millis(5));
+                let mut worst = (Duration::ZERO, 0.0);
+                while !s.load(Ordering::Relaxed) {
+                    let t = Instant::now();
+                    std::thread::sleep(nap);
+                    let late = t.elapsed().saturating_sub(nap);
+                    if late > worst.0 {
+                        worst = (late, start.elapsed().as_secs_f64());
+                    }
+                }
+                worst
+            })
+            .ok();
+        let realtime = handle.is_some() && rx.recv().unwrap_or(false);
+        FreezeWatch { stop, handle, realtime }
+    }
+
+    /// Stops watching: the worst lateness seen and when (seconds after the start).
+    pub fn finish(mut self) -> (Duration, f64) {
+        self.stop.store(true, Ordering::Relaxed);
+        self.handle.take().and_then(|h| h.join().ok()).unwrap_or_default()
+    }
+}
+
+impl Drop for FreezeWatch {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+    }
+}
+
+/// Runs one real-time end-to-end scenario (`attempt` builds it: its own cell, its own ports) and
+/// runs it again — at most three times in all — only when it failed *and* a [`FreezeWatch`]
+/// saw the machine stop for [`FREEZE`] or more during it: a scenario in real time cannot say
+/// anything about plyfollow across a stopped machine (the core's reaction, fault 105 on stale
+/// robot state, is right, but it is not what these tests check). A failure without a freeze,
+/// or on the last attempt, is the test's failure, with the freeze said beside it.
+pub async fn retry_if_the_machine_froze<F, Fut>(what: &str, mut attempt: F)
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = ()> + Send + 'static,
+{
+    const ATTEMPTS: u32 = 3;
+    for k in 1..=ATTEMPTS {
+        let watch = FreezeWatch::start();
+        let realtime = watch.realtime;
+        let r = tokio::spawn(attempt()).await;
+        let (worst, at) = watch.finish();
+        let Err(e) = r else { return };
+        if !e.is_panic() {
+            panic!("{what}: attempt {k} did not finish: {e}");
+        }
+        let froze = worst >= FREEZE;
+        let said = format!(
+            "{what}: attempt {k} of {ATTEMPTS} failed; the freeze watch{} woke {:.1} ms late at most ({at:.2} s in)",
+            if realtime {
+                " (SCHED_FIFO 90)"
+            } else {
+                " (normal priority: SCHED_FIFO refused)"
+            },
+            worst.as_secs_f64() * 1e3
+        );
+        if froze && k < ATTEMPTS {
+            tracing::warn!("{said}: the machine stopped, so the scenario runs again");
+            eprintln!("{said}: the machine stopped, so the scenario runs again");
+            continue;
+        }
+        eprintln!(
+            "{said}{}",
+            if froze {
+                ": the machine stopped in every attempt"
+            } else {
+                ": no freeze, a real failure"
+            }
+        );
+        std::panic::resume_unwind(e.into_panic());
+    }
+}

@@ -2,6 +2,8 @@
 //! emulated UR controller on real Modbus TCP) and the real nodes — perception (the truth
 //! stand-in), the control node, the UR bridge — on real Zenoh over loopback, in real time.
 //! Each test is its own cell (own name, Modbus port and Zenoh port), so they run side by side.
+//! A scenario that fails while the machine itself stopped (see
+//! [`plyfollow_tests::FreezeWatch`]) runs again, at most three times in all, and says so.
 #![allow(clippy::unwrap_used)]
 
 use std::time::Duration;
@@ -10,7 +12,7 @@ use plyfollow_core::Deformation;
 use plyfollow_io::{OperatorCommand, ZenohArgs};
 use plyfollow_sim::cell::{CellOptions, Record, SilCell, free_port, shipped_config};
 use plyfollow_sim::ur::Fault;
-use plyfollow_tests::{DemoCheck, FOLLOW_DEMO_CHECKS, err_of, init_logs, within_rest};
+use plyfollow_tests::{DemoCheck, FOLLOW_DEMO_CHECKS, err_of, init_logs, retry_if_the_machine_froze, within_rest};
 use tokio_modbus::client::Reader;
 
 fn options(cell: &str, scenario: &str) -> CellOptions {
@@ -50,9 +52,11 @@ async fn follow_into_the_step_back(cell: &SilCell) -> f64 {
     assert!(speed > 0.03, "the robot should be following the person, moving at {speed} m/s");
     let before = cell.record().last_status().cloned().unwrap();
     assert_eq!(
-        before.mode, "following",
-        "the core must be following before the test starts ({})",
-        before.status
+        before.mode,
+        "following",
+        "the core must be following before the test starts ({}); {}",
+        before.status,
+        cell.record().timing()
     );
     speed
 }
@@ -82,188 +86,214 @@ async fn follower_status(address: &str) -> u16 {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_robot_follows_each_motion_with_the_right_sign_and_the_ply_returns_to_rest() {
+    async fn attempt() {
+        let cell = start(options("e2e-follow", "follow_demo")).await.unwrap();
+        let reference = cell.config.config.core.reference;
+        cell.enable(Duration::from_secs(5)).await.unwrap();
+        let start = last_tcp(&cell.record());
+        for DemoCheck { at_s: t, what, axis, by } in FOLLOW_DEMO_CHECKS {
+            cell.sleep_until(t).await;
+            let r = cell.record();
+            let d = r.mean_truth(0.5).unwrap();
+            assert!(
+                within_rest(d, reference),
+                "after the {what}: the true deformation {d:?} is not within 2 cm / 3° of the reference {reference:?} (errors {:?})",
+                err_of(d, reference)
+            );
+            let tcp = last_tcp(&r);
+            let moved = tcp[axis] - start[axis];
+            assert!(
+                moved > 0.6 * by && moved < 1.4 * by,
+                "after the {what}: the TCP moved {moved:+.3} along base axis {axis}, the person {by:+.3} (right sign, about as far)"
+            );
+            let s = r.last_status().unwrap();
+            assert!(
+                s.mode == "following",
+                "after the {what}: mode {} ({}); {}",
+                s.mode,
+                s.status,
+                r.timing()
+            );
+        }
+        eprintln!("e2e-follow timing: {}", cell.record().timing());
+        let (r, report) = cell.shutdown().await.unwrap();
+        assert!(report.steps > 10_000, "the world ran {} cycles", report.steps);
+        assert_eq!(r.malformed, 0);
+        // Every command was within the configured limits (0.25 m/s, 0.5 rad/s).
+        for (_, c) in &r.commands {
+            let v = (c.twist[0].powi(2) + c.twist[1].powi(2) + c.twist[2].powi(2)).sqrt();
+            let w = (c.twist[3].powi(2) + c.twist[4].powi(2) + c.twist[5].powi(2)).sqrt();
+            assert!(v <= 0.25 + 1e-9 && w <= 0.5 + 1e-9, "command {c:?} beyond the limits");
+        }
+    }
     init_logs();
-    let cell = start(options("e2e-follow", "follow_demo")).await.unwrap();
-    let reference = cell.config.config.core.reference;
-    cell.enable(Duration::from_secs(5)).await.unwrap();
-    let start = last_tcp(&cell.record());
-    for DemoCheck { at_s: t, what, axis, by } in FOLLOW_DEMO_CHECKS {
-        cell.sleep_until(t).await;
-        let r = cell.record();
-        let d = r.mean_truth(0.5).unwrap();
-        assert!(
-            within_rest(d, reference),
-            "after the {what}: the true deformation {d:?} is not within 2 cm / 3° of the reference {reference:?} (errors {:?})",
-            err_of(d, reference)
-        );
-        let tcp = last_tcp(&r);
-        let moved = tcp[axis] - start[axis];
-        assert!(
-            moved > 0.6 * by && moved < 1.4 * by,
-            "after the {what}: the TCP moved {moved:+.3} along base axis {axis}, the person {by:+.3} (right sign, about as far)"
-        );
-        let s = r.last_status().unwrap();
-        assert!(s.mode == "following", "after the {what}: mode {} ({})", s.mode, s.status);
-    }
-    let (r, report) = cell.shutdown().await.unwrap();
-    assert!(report.steps > 10_000, "the world ran {} cycles", report.steps);
-    assert_eq!(r.malformed, 0);
-    // Every command was within the configured limits (0.25 m/s, 0.5 rad/s).
-    for (_, c) in &r.commands {
-        let v = (c.twist[0].powi(2) + c.twist[1].powi(2) + c.twist[2].powi(2)).sqrt();
-        let w = (c.twist[3].powi(2) + c.twist[4].powi(2) + c.twist[5].powi(2)).sqrt();
-        assert!(v <= 0.25 + 1e-9 && w <= 0.5 + 1e-9, "command {c:?} beyond the limits");
-    }
+    retry_if_the_machine_froze(
+        "the_robot_follows_each_motion_with_the_right_sign_and_the_ply_returns_to_rest",
+        attempt,
+    )
+    .await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn when_the_control_node_goes_silent_the_bridge_stops_the_robot() {
+    async fn attempt() {
+        let cell = start(options("e2e-silent", "follow_demo")).await.unwrap();
+        let address = cell.config.config.ur.address.clone();
+        let speed = follow_into_the_step_back(&cell).await;
+        // Its commands stop; it stays alive (its liveliness token too), so only the last command's
+        // validity can stop the robot.
+        let silent_at = cell.now_s();
+        cell.mute_control();
+        // At rest within the command's validity (50 ms) + the deceleration (≤ 0.25 m/s at the
+        // follower's 0.5 m/s²: 0.5 s) + the camera's 30 Hz sampling and scheduling margin.
+        let valid_s = cell.config.config.control.command_valid_for_ms * 1e-3;
+        let bound = valid_s + speed / cell.config.config.core.limits.linear_acceleration + 0.35;
+        cell.wait_for("the robot to come to rest", Duration::from_secs(3), |r| {
+            r.tcp.last().is_some_and(|s| s.0 > silent_at + 0.2) && r.tcp_speed(0.1).is_some_and(|v| v < 0.002)
+        })
+        .await
+        .unwrap();
+        let rest_at = came_to_rest_at(&cell.record());
+        eprintln!(
+            "silent control: moving at {speed:.3} m/s, at rest {:.3} s later (bound {bound:.3} s)",
+            rest_at - silent_at
+        );
+        assert!(
+            rest_at - silent_at <= bound,
+            "at rest {:.3} s after the control node went silent; bound {bound:.3} s",
+            rest_at - silent_at
+        );
+        // The bridge wrote mode 0 (follower status 3, "stopped by mode"), not the watchdog (2).
+        assert_eq!(follower_status(&address).await, 3);
+        let last = *cell.record().commands.last().unwrap();
+        assert!(
+            last.0 <= silent_at + 0.02,
+            "no command after the node went silent (last at {:.3} s)",
+            last.0
+        );
+        assert!(
+            last.1.twist.iter().any(|v| *v != 0.0),
+            "the last command was still a motion: only its expiry can have stopped the robot"
+        );
+        cell.shutdown().await.unwrap();
+    }
     init_logs();
-    let cell = start(options("e2e-silent", "follow_demo")).await.unwrap();
-    let address = cell.config.config.ur.address.clone();
-    let speed = follow_into_the_step_back(&cell).await;
-    // Its commands stop; it stays alive (its liveliness token too), so only the last command's
-    // validity can stop the robot.
-    let silent_at = cell.now_s();
-    cell.mute_control();
-    // At rest within the command's validity (50 ms) + the deceleration (≤ 0.25 m/s at the
-    // follower's 0.5 m/s²: 0.5 s) + the camera's 30 Hz sampling and scheduling margin.
-    let valid_s = cell.config.config.control.command_valid_for_ms * 1e-3;
-    let bound = valid_s + speed / cell.config.config.core.limits.linear_acceleration + 0.35;
-    cell.wait_for("the robot to come to rest", Duration::from_secs(3), |r| {
-        r.tcp.last().is_some_and(|s| s.0 > silent_at + 0.2) && r.tcp_speed(0.1).is_some_and(|v| v < 0.002)
-    })
-    .await
-    .unwrap();
-    let rest_at = came_to_rest_at(&cell.record());
-    eprintln!(
-        "silent control: moving at {speed:.3} m/s, at rest {:.3} s later (bound {bound:.3} s)",
-        rest_at - silent_at
-    );
-    assert!(
-        rest_at - silent_at <= bound,
-        "at rest {:.3} s after the control node went silent; bound {bound:.3} s",
-        rest_at - silent_at
-    );
-    // The bridge wrote mode 0 (follower status 3, "stopped by mode"), not the watchdog (2).
-    assert_eq!(follower_status(&address).await, 3);
-    let last = *cell.record().commands.last().unwrap();
-    assert!(
-        last.0 <= silent_at + 0.02,
-        "no command after the node went silent (last at {:.3} s)",
-        last.0
-    );
-    assert!(
-        last.1.twist.iter().any(|v| *v != 0.0),
-        "the last command was still a motion: only its expiry can have stopped the robot"
-    );
-    cell.shutdown().await.unwrap();
+    retry_if_the_machine_froze("when_the_control_node_goes_silent_the_bridge_stops_the_robot", attempt).await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn when_the_bridge_dies_the_followers_watchdog_stops_the_robot() {
+    async fn attempt() {
+        let mut cell = start(options("e2e-bridge", "follow_demo")).await.unwrap();
+        let address = cell.config.config.ur.address.clone();
+        let speed = follow_into_the_step_back(&cell).await;
+        let died_at = cell.now_s();
+        cell.kill_bridge();
+        let timeout_s = f64::from(cell.config.config.ur.command_timeout_ms) * 1e-3;
+        cell.wait_for("the robot to come to rest", Duration::from_secs(3), |r| {
+            r.tcp.last().is_some_and(|s| s.0 > died_at + 0.2) && r.tcp_speed(0.1).is_some_and(|v| v < 0.002)
+        })
+        .await
+        .unwrap();
+        let rest_at = came_to_rest_at(&cell.record());
+        // The watchdog fires after command_timeout_ms (100 ms) without a new block, then stopl at
+        // the last block's acceleration (0.5 m/s²).
+        let bound = timeout_s + speed / cell.config.config.core.limits.linear_acceleration + 0.35;
+        eprintln!(
+            "dead bridge: moving at {speed:.3} m/s, at rest {:.3} s later (bound {bound:.3} s)",
+            rest_at - died_at
+        );
+        assert!(rest_at - died_at <= bound, "the watchdog took too long: {:.3} s", rest_at - died_at);
+        // The follower stopped by its watchdog: status 2.
+        assert_eq!(follower_status(&address).await, 2);
+        cell.shutdown().await.unwrap();
+    }
     init_logs();
-    let mut cell = start(options("e2e-bridge", "follow_demo")).await.unwrap();
-    let address = cell.config.config.ur.address.clone();
-    let speed = follow_into_the_step_back(&cell).await;
-    let died_at = cell.now_s();
-    cell.kill_bridge();
-    let timeout_s = f64::from(cell.config.config.ur.command_timeout_ms) * 1e-3;
-    cell.wait_for("the robot to come to rest", Duration::from_secs(3), |r| {
-        r.tcp.last().is_some_and(|s| s.0 > died_at + 0.2) && r.tcp_speed(0.1).is_some_and(|v| v < 0.002)
-    })
-    .await
-    .unwrap();
-    let rest_at = came_to_rest_at(&cell.record());
-    // The watchdog fires after command_timeout_ms (100 ms) without a new block, then stopl at
-    // the last block's acceleration (0.5 m/s²).
-    let bound = timeout_s + speed / cell.config.config.core.limits.linear_acceleration + 0.35;
-    eprintln!(
-        "dead bridge: moving at {speed:.3} m/s, at rest {:.3} s later (bound {bound:.3} s)",
-        rest_at - died_at
-    );
-    assert!(rest_at - died_at <= bound, "the watchdog took too long: {:.3} s", rest_at - died_at);
-    // The follower stopped by its watchdog: status 2.
-    assert_eq!(follower_status(&address).await, 2);
-    cell.shutdown().await.unwrap();
+    retry_if_the_machine_froze("when_the_bridge_dies_the_followers_watchdog_stops_the_robot", attempt).await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_protective_stop_faults_the_core_and_reset_works_only_after_unlock() {
+    async fn attempt() {
+        let cell = start(options("e2e-pstop", "stand_still")).await.unwrap();
+        cell.enable(Duration::from_secs(5)).await.unwrap();
+        cell.inject(Fault::ProtectiveStop, None).await.unwrap();
+        cell.wait_for("fault 102 (protective stop)", Duration::from_secs(3), |r| {
+            r.last_status().is_some_and(|s| s.mode == "fault" && s.status_code == 102)
+        })
+        .await
+        .unwrap();
+        let t = cell.now_s();
+        cell.wait_for("zero commands", Duration::from_secs(2), |r| {
+            r.commands.last().is_some_and(|c| c.0 > t && c.1.twist.iter().all(|v| *v == 0.0))
+        })
+        .await
+        .unwrap();
+        // Reset is refused while the robot is still stopped.
+        cell.operator(OperatorCommand::Reset).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        let s = cell.record().last_status().cloned().unwrap();
+        assert_eq!(
+            (s.mode.as_str(), s.status_code),
+            ("fault", 102),
+            "reset must be refused before unlock"
+        );
+        cell.unlock().await.unwrap();
+        cell.wait_for("the robot state to show the unlock", Duration::from_secs(3), |r| {
+            r.last_robot().is_some_and(|s| !s.protective_stop)
+        })
+        .await
+        .unwrap();
+        cell.operator(OperatorCommand::Reset).await.unwrap();
+        cell.wait_for("disabled after reset", Duration::from_secs(3), |r| {
+            r.last_status().is_some_and(|s| s.mode == "disabled")
+        })
+        .await
+        .unwrap();
+        cell.enable(Duration::from_secs(5)).await.unwrap();
+        cell.shutdown().await.unwrap();
+    }
     init_logs();
-    let cell = start(options("e2e-pstop", "stand_still")).await.unwrap();
-    cell.enable(Duration::from_secs(5)).await.unwrap();
-    cell.inject(Fault::ProtectiveStop, None).await.unwrap();
-    cell.wait_for("fault 102 (protective stop)", Duration::from_secs(3), |r| {
-        r.last_status().is_some_and(|s| s.mode == "fault" && s.status_code == 102)
-    })
-    .await
-    .unwrap();
-    let t = cell.now_s();
-    cell.wait_for("zero commands", Duration::from_secs(2), |r| {
-        r.commands.last().is_some_and(|c| c.0 > t && c.1.twist.iter().all(|v| *v == 0.0))
-    })
-    .await
-    .unwrap();
-    // Reset is refused while the robot is still stopped.
-    cell.operator(OperatorCommand::Reset).await.unwrap();
-    tokio::time::sleep(Duration::from_millis(500)).await;
-    let s = cell.record().last_status().cloned().unwrap();
-    assert_eq!(
-        (s.mode.as_str(), s.status_code),
-        ("fault", 102),
-        "reset must be refused before unlock"
-    );
-    cell.unlock().await.unwrap();
-    cell.wait_for("the robot state to show the unlock", Duration::from_secs(3), |r| {
-        r.last_robot().is_some_and(|s| !s.protective_stop)
-    })
-    .await
-    .unwrap();
-    cell.operator(OperatorCommand::Reset).await.unwrap();
-    cell.wait_for("disabled after reset", Duration::from_secs(3), |r| {
-        r.last_status().is_some_and(|s| s.mode == "disabled")
-    })
-    .await
-    .unwrap();
-    cell.enable(Duration::from_secs(5)).await.unwrap();
-    cell.shutdown().await.unwrap();
+    retry_if_the_machine_froze("a_protective_stop_faults_the_core_and_reset_works_only_after_unlock", attempt).await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn set_reference_while_following_moves_the_rest_and_an_operator_stop_latches() {
+    async fn attempt() {
+        let cell = start(options("e2e-operator", "stand_still")).await.unwrap();
+        let reference = cell.config.config.core.reference;
+        cell.enable(Duration::from_secs(5)).await.unwrap();
+        let start = last_tcp(&cell.record());
+        // A rest state 6 cm longer: with the person still, the robot backs away (−y) by 6 cm.
+        let new_ref = Deformation::new(reference.x, reference.y + 0.06, reference.z, reference.ry, reference.rz);
+        cell.operator(OperatorCommand::SetReference { reference: new_ref }).await.unwrap();
+        cell.wait_for("the new reference in control/status", Duration::from_secs(2), |r| {
+            r.last_status().is_some_and(|s| (s.reference.y - new_ref.y).abs() < 1e-9)
+        })
+        .await
+        .unwrap();
+        cell.wait_for("the ply at the new rest", Duration::from_secs(6), |r| {
+            r.mean_truth(0.3).is_some_and(|d| within_rest(d, new_ref))
+        })
+        .await
+        .unwrap();
+        let moved = last_tcp(&cell.record())[1] - start[1];
+        assert!(
+            moved < -0.03,
+            "the robot should have moved −y (away from the person), moved {moved:+.3}"
+        );
+        cell.operator(OperatorCommand::Stop).await.unwrap();
+        cell.wait_for("fault 108 (operator stop)", Duration::from_secs(2), |r| {
+            r.last_status().is_some_and(|s| s.mode == "fault" && s.status_code == 108)
+        })
+        .await
+        .unwrap();
+        // Enable alone does not clear it.
+        cell.operator(OperatorCommand::Enable).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(400)).await;
+        assert_eq!(cell.record().last_status().unwrap().status_code, 108);
+        cell.shutdown().await.unwrap();
+    }
     init_logs();
-    let cell = start(options("e2e-operator", "stand_still")).await.unwrap();
-    let reference = cell.config.config.core.reference;
-    cell.enable(Duration::from_secs(5)).await.unwrap();
-    let start = last_tcp(&cell.record());
-    // A rest state 6 cm longer: with the person still, the robot backs away (−y) by 6 cm.
-    let new_ref = Deformation::new(reference.x, reference.y + 0.06, reference.z, reference.ry, reference.rz);
-    cell.operator(OperatorCommand::SetReference { reference: new_ref }).await.unwrap();
-    cell.wait_for("the new reference in control/status", Duration::from_secs(2), |r| {
-        r.last_status().is_some_and(|s| (s.reference.y - new_ref.y).abs() < 1e-9)
-    })
-    .await
-    .unwrap();
-    cell.wait_for("the ply at the new rest", Duration::from_secs(6), |r| {
-        r.mean_truth(0.3).is_some_and(|d| within_rest(d, new_ref))
-    })
-    .await
-    .unwrap();
-    let moved = last_tcp(&cell.record())[1] - start[1];
-    assert!(
-        moved < -0.03,
-        "the robot should have moved −y (away from the person), moved {moved:+.3}"
-    );
-    cell.operator(OperatorCommand::Stop).await.unwrap();
-    cell.wait_for("fault 108 (operator stop)", Duration::from_secs(2), |r| {
-        r.last_status().is_some_and(|s| s.mode == "fault" && s.status_code == 108)
-    })
-    .await
-    .unwrap();
-    // Enable alone does not clear it.
-    cell.operator(OperatorCommand::Enable).await.unwrap();
-    tokio::time::sleep(Duration::from_millis(400)).await;
-    assert_eq!(cell.record().last_status().unwrap().status_code, 108);
-    cell.shutdown().await.unwrap();
+    retry_if_the_machine_froze("set_reference_while_following_moves_the_rest_and_an_operator_stop_latches", attempt).await;
 }
