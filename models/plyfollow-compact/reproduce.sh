@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The exact commands that made this model folder (run from anywhere; about 1.5 hours on the
 # 2-core machine of BENCHMARKS.md, most of it training). WORK (default /tmp/plyfollow-ship)
-# holds the dataset (~6 GB) and the prepared arrays (~1 GB).
+# holds the dataset (~11 GB) and the prepared arrays (~2 GB).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
 work="${WORK:-/tmp/plyfollow-ship}"
@@ -10,11 +10,11 @@ cargo build --release -p plyfollow-sim -p plyfollow-io
 bin=target/release
 
 # 1. The synthetic dataset: the paper's prepreg ply, its grid (±0.105 m by 0.03 m, ±20° by 5°),
-#    its nine grasp configurations; 7.5 % of the 41472 poses per grasp sampled (seeded), one
+#    its nine grasp configurations; 15 % of the 41472 poses per grasp sampled (seeded), one
 #    shot per pose, the person's body drawn as in the demo, each frame's floor at a random
-#    height within ±0.20 m (so the CNN cannot read z off the floor's distance). 27 990 frames.
+#    height within ±0.20 m (so the CNN cannot read z off the floor's distance). 55 989 frames.
 "$bin/plyfollow-sim" dataset --config config/sim.toml --out "$work/data" \
-    --fraction 0.075 --shots 1 --body-visible true --floor-jitter-m 0.2
+    --fraction 0.15 --shots 1 --body-visible true --floor-jitter-m 0.2
 # 2. The paper's split by label: g2, g6 and g7 left out (the unused-grasp set; one per spacing
 #    and per offset of Fig. 6), 1/5 of the rest for testing, member k validating on part k.
 "$bin/plyfollow" dataset split "$work/data" --grasps g1,g3,g4,g5,g8,g9 --seed 1
