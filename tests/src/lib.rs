@@ -271,13 +271,17 @@ impl Drop for FreezeWatch {
 /// saw the machine stop for [`FREEZE`] or more during it: a scenario in real time cannot say
 /// anything about plyfollow across a stopped machine (the core's reaction, fault 105 on stale
 /// robot state, is right, but it is not what these tests check). A failure without a freeze,
-/// or on the last attempt, is the test's failure, with the freeze said beside it.
-pub async fn retry_if_the_machine_froze<F, Fut>(what: &str, mut attempt: F)
+/// or on the last attempt, is the test's failure, with the freeze said beside it. Starts the
+/// logs ([`init_logs`]) and names the scenario after the test (libtest's thread name).
+pub async fn retry_if_the_machine_froze<F, Fut>(mut attempt: F)
 where
     F: FnMut() -> Fut,
     Fut: std::future::Future<Output = ()> + Send + 'static,
 {
     const ATTEMPTS: u32 = 3;
+    init_logs();
+    let thread = std::thread::current();
+    let what = thread.name().unwrap_or("the scenario");
     for k in 1..=ATTEMPTS {
         let watch = FreezeWatch::start();
         let realtime = watch.realtime;
@@ -298,7 +302,6 @@ where
             worst.as_secs_f64() * 1e3
         );
         if froze && k < ATTEMPTS {
-            tracing::warn!("{said}: the machine stopped, so the scenario runs again");
             eprintln!("{said}: the machine stopped, so the scenario runs again");
             continue;
         }

@@ -163,8 +163,7 @@ async fn an_interrupted_acquisition_resumes_and_labels_the_poses_the_robot_reach
         cell.shutdown().await.unwrap();
         std::fs::remove_dir_all(&out).ok();
     }
-    plyfollow_tests::init_logs();
-    plyfollow_tests::retry_if_the_machine_froze("an_interrupted_acquisition_resumes_and_labels_the_poses_the_robot_reached", attempt).await;
+    plyfollow_tests::retry_if_the_machine_froze(attempt).await;
 }
 
 fn walk(dir: &std::path::Path) -> Vec<PathBuf> {

@@ -12,7 +12,7 @@ use plyfollow_core::Deformation;
 use plyfollow_io::{OperatorCommand, ZenohArgs};
 use plyfollow_sim::cell::{CellOptions, Record, SilCell, free_port, shipped_config};
 use plyfollow_sim::ur::Fault;
-use plyfollow_tests::{DemoCheck, FOLLOW_DEMO_CHECKS, err_of, init_logs, retry_if_the_machine_froze, within_rest};
+use plyfollow_tests::{DemoCheck, FOLLOW_DEMO_CHECKS, err_of, retry_if_the_machine_froze, within_rest};
 use tokio_modbus::client::Reader;
 
 fn options(cell: &str, scenario: &str) -> CellOptions {
@@ -126,12 +126,7 @@ async fn the_robot_follows_each_motion_with_the_right_sign_and_the_ply_returns_t
             assert!(v <= 0.25 + 1e-9 && w <= 0.5 + 1e-9, "command {c:?} beyond the limits");
         }
     }
-    init_logs();
-    retry_if_the_machine_froze(
-        "the_robot_follows_each_motion_with_the_right_sign_and_the_ply_returns_to_rest",
-        attempt,
-    )
-    .await;
+    retry_if_the_machine_froze(attempt).await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -177,8 +172,7 @@ async fn when_the_control_node_goes_silent_the_bridge_stops_the_robot() {
         );
         cell.shutdown().await.unwrap();
     }
-    init_logs();
-    retry_if_the_machine_froze("when_the_control_node_goes_silent_the_bridge_stops_the_robot", attempt).await;
+    retry_if_the_machine_froze(attempt).await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -208,8 +202,7 @@ async fn when_the_bridge_dies_the_followers_watchdog_stops_the_robot() {
         assert_eq!(follower_status(&address).await, 2);
         cell.shutdown().await.unwrap();
     }
-    init_logs();
-    retry_if_the_machine_froze("when_the_bridge_dies_the_followers_watchdog_stops_the_robot", attempt).await;
+    retry_if_the_machine_froze(attempt).await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -253,8 +246,7 @@ async fn a_protective_stop_faults_the_core_and_reset_works_only_after_unlock() {
         cell.enable(Duration::from_secs(5)).await.unwrap();
         cell.shutdown().await.unwrap();
     }
-    init_logs();
-    retry_if_the_machine_froze("a_protective_stop_faults_the_core_and_reset_works_only_after_unlock", attempt).await;
+    retry_if_the_machine_froze(attempt).await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -294,6 +286,5 @@ async fn set_reference_while_following_moves_the_rest_and_an_operator_stop_latch
         assert_eq!(cell.record().last_status().unwrap().status_code, 108);
         cell.shutdown().await.unwrap();
     }
-    init_logs();
-    retry_if_the_machine_froze("set_reference_while_following_moves_the_rest_and_an_operator_stop_latches", attempt).await;
+    retry_if_the_machine_froze(attempt).await;
 }

@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use plyfollow_io::ZenohArgs;
 use plyfollow_sim::cell::{CellOptions, EstimatorChoice, SilCell, free_port, shipped_config};
-use plyfollow_tests::{DemoCheck, FOLLOW_DEMO_CHECKS, err_of, init_logs, retry_if_the_machine_froze, within_rest};
+use plyfollow_tests::{DemoCheck, FOLLOW_DEMO_CHECKS, err_of, retry_if_the_machine_froze, within_rest};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn with_the_shipped_model_the_robot_follows_each_motion_and_the_ply_returns_to_rest() {
@@ -60,10 +60,5 @@ async fn with_the_shipped_model_the_robot_follows_each_motion_and_the_ply_return
         }
         cell.shutdown().await.unwrap();
     }
-    init_logs();
-    retry_if_the_machine_froze(
-        "with_the_shipped_model_the_robot_follows_each_motion_and_the_ply_returns_to_rest",
-        attempt,
-    )
-    .await;
+    retry_if_the_machine_froze(attempt).await;
 }
