@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Creates (or reuses) a virtual environment with PyPI's pymodbus (pinned), an independent Modbus
 # implementation the UR bridge is tested against, under target/ (so `cargo clean` removes it).
-# Prints the environment's python last. tests/tests/ur_standin.rs runs it when needed.
+# Prints the environment's python last. tests/tests/integration/ur_standin.rs runs it when needed.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
 venv="$root/target/pymodbus-venv"

@@ -16,6 +16,7 @@ use super::{ControlError, ControlOptions, LoopPorts, LoopWindow, TickRecord};
 use crate::clock::{Clock, wall_us};
 use crate::msg::control::{CommandMode, LoopStats, SessionId, TwistCommand};
 
+/// Wall-clock minus monotonic µs, the smallest of three adjacent readings (a preemption between
 /// the two reads only makes a reading larger).
 fn wall_offset(clock: &Clock) -> i64 {
     (0..3)
@@ -156,8 +157,8 @@ impl ControlLoop {
             let now = self.clock.now();
             self.step(now);
             let work_us = wake.elapsed().as_micros() as u64;
-            self.window.work_max_us = self.window.work_max_us.max(work_us);
-            self.totals.work_max_us = self.totals.work_max_us.max(work_us);
+            self.window.record_work(work_us);
+            self.totals.record_work(work_us);
             prev_wake = Some(wake);
             deadline += period;
         }

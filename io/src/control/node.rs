@@ -169,6 +169,30 @@ fn declare_err(what: &'static str) -> impl Fn(zenoh::Error) -> ControlError {
 
 type Subscriber = zenoh::pubsub::Subscriber<()>;
 
+/// A subscriber (`what`, for its error) on `key` that decodes each sample as JSON `T` and hands
+/// it to `on_message`; a sample that does not decode is counted as malformed and logged as
+/// `malformed` at most once a second.
+async fn subscribe_json<T: serde::de::DeserializeOwned>(
+    session: &zenoh::Session,
+    (key, what, malformed): (String, &'static str, &'static str),
+    ports: &LoopPorts,
+    on_message: impl Fn(&LoopPorts, T) + Send + Sync + 'static,
+) -> Result<Subscriber, ControlError> {
+    let p = ports.clone();
+    let bad = Mutex::new(Limited::new(malformed));
+    session
+        .declare_subscriber(key)
+        .callback(move |sample| match serde_json::from_slice::<T>(&sample.payload().to_bytes()) {
+            Ok(m) => on_message(&p, m),
+            Err(e) => {
+                bump(&p.shared.counters.malformed);
+                lock(&bad).warn(&e);
+            }
+        })
+        .await
+        .map_err(declare_err(what))
+}
+
 /// `perception/estimate` into the loop's estimate queue, with its transit time.
 async fn subscribe_estimates(
     session: &zenoh::Session,
@@ -176,31 +200,26 @@ async fn subscribe_estimates(
     ports: &LoopPorts,
     options: ControlOptions,
 ) -> Result<Subscriber, ControlError> {
-    let (p, clock) = (ports.clone(), options.clock);
-    let bad = Mutex::new(Limited::new("malformed estimate"));
+    let clock = options.clock;
     let full = Mutex::new(Limited::new("estimate queue full, oldest dropped"));
-    session
-        .declare_subscriber(keys.perception_estimate())
-        .callback(move |sample| {
-            let c = &p.shared.counters;
-            match serde_json::from_slice::<EstimateMsg>(&sample.payload().to_bytes()) {
-                Ok(m) => {
-                    let (now, wall) = (clock.now(), wall_us());
-                    p.shared
-                        .transit_us
-                        .store(wall as i64 - m.captured_stamp_us as i64, Ordering::Relaxed);
-                    if !p.push_estimate(now, estimate_input(&m, wall, now)) {
-                        lock(&full).warn(&format_args!("{} inputs lost so far", c.input_overflow.load(Ordering::Relaxed)));
-                    }
-                }
-                Err(e) => {
-                    bump(&c.malformed);
-                    lock(&bad).warn(&e);
-                }
-            }
-        })
-        .await
-        .map_err(declare_err("the perception/estimate subscriber"))
+    let on_estimate = move |p: &LoopPorts, m: EstimateMsg| {
+        let (now, wall) = (clock.now(), wall_us());
+        p.shared
+            .transit_us
+            .store(wall as i64 - m.captured_stamp_us as i64, Ordering::Relaxed);
+        if !p.push_estimate(now, estimate_input(&m, wall, now)) {
+            let lost = p.shared.counters.input_overflow.load(Ordering::Relaxed);
+            lock(&full).warn(&format_args!("{lost} inputs lost so far"));
+        }
+    };
+    let what = "the perception/estimate subscriber";
+    subscribe_json(
+        session,
+        (keys.perception_estimate(), what, "malformed estimate"),
+        ports,
+        on_estimate,
+    )
+    .await
 }
 
 /// `robot/state` into the loop's robot-state queue; a state whose link is down is counted and
@@ -211,37 +230,26 @@ async fn subscribe_robot_states(
     ports: &LoopPorts,
     options: ControlOptions,
 ) -> Result<Subscriber, ControlError> {
-    let (p, clock) = (ports.clone(), options.clock);
-    let bad = Mutex::new(Limited::new("malformed robot state"));
+    let clock = options.clock;
     let full = Mutex::new(Limited::new("robot state queue full, oldest dropped"));
     let down = Mutex::new(Limited::new("robot link down, state not used"));
-    session
-        .declare_subscriber(keys.robot_state())
-        .callback(move |sample| {
-            let c = &p.shared.counters;
-            match serde_json::from_slice::<RobotStateMsg>(&sample.payload().to_bytes()) {
-                Ok(m) => {
-                    let (now, wall) = (clock.now(), wall_us());
-                    match robot_state_input(&m, wall, now) {
-                        Some(s) => {
-                            if !p.push_robot_state(now, s) {
-                                lock(&full).warn(&format_args!("{} inputs lost so far", c.input_overflow.load(Ordering::Relaxed)));
-                            }
-                        }
-                        None => {
-                            bump(&c.robot_states_link_down);
-                            lock(&down).warn(&m.last_error.as_deref().unwrap_or("no reason given"));
-                        }
-                    }
-                }
-                Err(e) => {
-                    bump(&c.malformed);
-                    lock(&bad).warn(&e);
+    let on_state = move |p: &LoopPorts, m: RobotStateMsg| {
+        let (now, wall) = (clock.now(), wall_us());
+        match robot_state_input(&m, wall, now) {
+            Some(s) => {
+                if !p.push_robot_state(now, s) {
+                    let lost = p.shared.counters.input_overflow.load(Ordering::Relaxed);
+                    lock(&full).warn(&format_args!("{lost} inputs lost so far"));
                 }
             }
-        })
-        .await
-        .map_err(declare_err("the robot/state subscriber"))
+            None => {
+                bump(&p.shared.counters.robot_states_link_down);
+                lock(&down).warn(&m.last_error.as_deref().unwrap_or("no reason given"));
+            }
+        }
+    };
+    let what = "the robot/state subscriber";
+    subscribe_json(session, (keys.robot_state(), what, "malformed robot state"), ports, on_state).await
 }
 
 /// `control/operator` into the loop's operator queue (a full queue refuses the new command).
@@ -251,27 +259,21 @@ async fn subscribe_operator(
     ports: &LoopPorts,
     options: ControlOptions,
 ) -> Result<Subscriber, ControlError> {
-    let (p, clock) = (ports.clone(), options.clock);
-    let bad = Mutex::new(Limited::new("malformed operator command"));
-    session
-        .declare_subscriber(keys.control_operator())
-        .callback(move |sample| {
-            let c = &p.shared.counters;
-            match serde_json::from_slice::<OperatorCommand>(&sample.payload().to_bytes()) {
-                Ok(cmd) => {
-                    info!("control: operator command {cmd:?}");
-                    if !p.push_operator(clock.now(), cmd.into()) {
-                        warn!("control: operator queue full, {cmd:?} refused");
-                    }
-                }
-                Err(e) => {
-                    bump(&c.malformed);
-                    lock(&bad).warn(&e);
-                }
-            }
-        })
-        .await
-        .map_err(declare_err("the control/operator subscriber"))
+    let clock = options.clock;
+    let on_command = move |p: &LoopPorts, cmd: OperatorCommand| {
+        info!("control: operator command {cmd:?}");
+        if !p.push_operator(clock.now(), cmd.into()) {
+            warn!("control: operator queue full, {cmd:?} refused");
+        }
+    };
+    let what = "the control/operator subscriber";
+    subscribe_json(
+        session,
+        (keys.control_operator(), what, "malformed operator command"),
+        ports,
+        on_command,
+    )
+    .await
 }
 
 /// Starts the publisher thread, then the control thread (woken publisher on every command);

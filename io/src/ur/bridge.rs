@@ -1,11 +1,11 @@
 //! The UR bridge node: `control/command` in, Modbus TCP to the controller, `robot/state` out.
 //!
-//! One tokio task owns the single Modbus TCP connection, so polls and command writes never
-//! interleave on the wire. It waits (biased, in this order) for: the stop request, an event from
-//! Zenoh (a command, a control claim appearing or going away), the guard's next deadline (a paced
-//! command, an expiry, a step of its stop ramp), and the poll tick. Zenoh callbacks only parse and
-//! forward; a burst of commands that queued while a request was in flight is coalesced to the
-//! newest one.
+//! The logic is the sans-IO [`Link`](super::link::Link) (connecting, polling, the guard, the
+//! sequence numbers, reconnecting, stopping); this module is its shell. One tokio task owns
+//! the single Modbus TCP connection and carries out the link's requests one at a time; it
+//! waits (biased, in this order) for the stop request, an event from Zenoh (a command, a control
+//! claim appearing or going away) and the link's next deadline. Zenoh callbacks only parse and
+//! forward; what queued while a request was in flight is handed to the link at once.
 //!
 //! Every command passes the [`Guard`](super::guard::Guard): only the holder of the control claim
 //! commands, every written block obeys the cell's speed and acceleration limits, and a refused or
@@ -13,28 +13,29 @@
 //! block. Every (re)connection writes a mode-0 block before anything else; when a write fails the
 //! link is dropped and the follower's watchdog (register 138) stops the robot.
 
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use plyfollow_core::LimitParams;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 use tokio::sync::{mpsc, oneshot};
 use tokio::task::JoinHandle;
-use tokio::time::MissedTickBehavior;
 use tokio_modbus::client::{Client, Context};
-use tracing::{debug, info, warn};
+use tracing::{info, warn};
 use zenoh::bytes::Encoding;
 use zenoh::sample::SampleKind;
 
 use super::codec;
-use super::guard::{Guard, GuardBlock, GuardLimits, Verdict};
+use super::guard::GuardLimits;
+use super::link::{Answer, Event, Link, Request};
 use super::regs;
 use super::request::{self, RequestError, RequestFailure};
 use crate::clock::wall_us;
 use crate::keys::Keys;
 use crate::msg::control::{SessionId, TwistCommand};
-use crate::msg::robot::{LinkState, RobotState};
+use crate::msg::robot::RobotState;
 use crate::util::{RateLimit, lock};
 
 /// The slowest poll rate accepted, Hz.
@@ -182,47 +183,12 @@ pub struct BridgeReport {
     pub stop_error: Option<String>,
 }
 
-/// What the Zenoh callbacks hand to the link task.
-#[derive(Debug)]
-enum Event {
-    /// A parsed command.
-    Command(TwistCommand),
-    /// A payload that was not a `TwistCommand`.
-    Malformed(String),
-    /// A control claim `alive/control/<session>` appeared (`true`) or went away (`false`).
-    Claim(SessionId, bool),
-}
-
 struct Shared {
+    /// The link's counters as of its last step (the task copies them).
     counters: Mutex<BridgeCounters>,
+    /// Events the Zenoh callbacks could not queue (counted here: the link never saw them).
+    events_dropped: AtomicU64,
     last_state: Mutex<Option<RobotState>>,
-}
-
-impl Shared {
-    fn count(&self, f: impl FnOnce(&mut BridgeCounters)) {
-        f(&mut lock(&self.counters));
-    }
-}
-
-/// One kind of problem, logged at most once a second.
-struct Limited {
-    what: &'static str,
-    rate: RateLimit,
-}
-
-impl Limited {
-    fn new(what: &'static str) -> Limited {
-        Limited {
-            what,
-            rate: RateLimit::new(),
-        }
-    }
-
-    fn warn(&mut self, message: &str) {
-        if let Some(suppressed) = self.rate.due() {
-            warn!(suppressed, "ur bridge: {}: {message}", self.what);
-        }
-    }
 }
 
 /// A running UR bridge. Dropping it without [`UrBridge::stop`] asks the task to ramp down, write
@@ -299,7 +265,9 @@ impl UrBridge {
     /// yet; `robot/state` says `reconnecting` until it is.
     pub async fn start(session: &zenoh::Session, keys: &Keys, options: UrBridgeOptions) -> Result<UrBridge, BridgeError> {
         check(&options)?;
-        let guard = Guard::new(options.guard_limits()).map_err(|(field, reason)| bad(field, options.limits, reason))?;
+        let origin = tokio::time::Instant::now();
+        let link =
+            Link::new(options.clone(), plyfollow_core::Instant::ZERO).map_err(|(field, reason)| bad(field, options.limits, reason))?;
         let declare_err = |what: &str| {
             let what = what.to_owned();
             move |source: zenoh::Error| BridgeError::Declare {
@@ -309,6 +277,7 @@ impl UrBridge {
         };
         let shared = Arc::new(Shared {
             counters: Mutex::new(BridgeCounters::default()),
+            events_dropped: AtomicU64::new(0),
             last_state: Mutex::new(None),
         });
         let publisher = session
@@ -328,7 +297,7 @@ impl UrBridge {
                     Err(e) => Event::Malformed(e.to_string()),
                 };
                 if tx.try_send(ev).is_err() {
-                    cb.count(|c| c.events_dropped += 1);
+                    cb.events_dropped.fetch_add(1, Ordering::Relaxed);
                 }
             })
             .await
@@ -347,7 +316,7 @@ impl UrBridge {
                     return;
                 };
                 if tx.try_send(Event::Claim(id, alive)).is_err() {
-                    cb.count(|c| c.events_dropped += 1);
+                    cb.events_dropped.fetch_add(1, Ordering::Relaxed);
                 }
             })
             .await
@@ -367,39 +336,17 @@ impl UrBridge {
             keys.robot_state()
         );
         let (stop_tx, stop_rx) = oneshot::channel();
-        let link = Link {
-            origin: tokio::time::Instant::now(),
-            guard,
-            backoff: options.reconnect_min,
-            options,
+        let task = LinkTask {
+            origin,
+            link,
+            address: options.address.clone(),
+            request_timeout: options.request_timeout,
             shared: shared.clone(),
             publisher,
             ctx: None,
-            ever_connected: false,
-            next_seq: 0,
-            holder_lost_seen: 0,
-            state: RobotState {
-                seq: 0,
-                stamp_us: 0,
-                link: LinkState::Reconnecting,
-                tcp_pose: [0.0; 6],
-                joints: [0.0; 6],
-                robot_mode: 0,
-                safety_mode: 0,
-                protective_stop: false,
-                emergency_stop: false,
-                follower_status: 0,
-                heartbeat_echo: 0,
-                poll_us: 0,
-                last_error: None,
-                guard: Default::default(),
-            },
-            state_seq: 0,
-            refused_log: Limited::new("command refused"),
-            expired_log: Limited::new("command expired"),
-            link_log: Limited::new("link"),
+            publish_log: RateLimit::new(),
         };
-        let task = tokio::spawn(link.run(events_rx, stop_rx));
+        let task = tokio::spawn(task.run(events_rx, stop_rx));
         Ok(UrBridge {
             shared,
             stop_tx: Some(stop_tx),
@@ -412,7 +359,10 @@ impl UrBridge {
 
     /// The counters so far.
     pub fn counters(&self) -> BridgeCounters {
-        *lock(&self.shared.counters)
+        BridgeCounters {
+            events_dropped: self.shared.events_dropped.load(Ordering::Relaxed),
+            ..*lock(&self.shared.counters)
+        }
     }
 
     /// The last `robot/state` published.
@@ -470,53 +420,21 @@ impl Drop for UrBridge {
     }
 }
 
-/// The task that owns the Modbus connection.
-struct Link {
-    /// The guard's clock starts here (`Instant` micros since).
+/// The task that owns the Modbus connection: it carries out the [`Link`]'s requests over
+/// Modbus TCP and publishes its `robot/state` messages; everything else is the link's.
+struct LinkTask {
+    /// The link's clock starts here (`Instant` micros since).
     origin: tokio::time::Instant,
-    guard: Guard,
-    options: UrBridgeOptions,
+    link: Link,
+    address: String,
+    request_timeout: Duration,
     shared: Arc<Shared>,
     publisher: zenoh::pubsub::Publisher<'static>,
     ctx: Option<Context>,
-    ever_connected: bool,
-    backoff: Duration,
-    /// The sequence number of the next block.
-    next_seq: u16,
-    /// The guard's `holder_lost` count last logged.
-    holder_lost_seen: u64,
-    /// The last readings (published with `reconnecting` while the link is down).
-    state: RobotState,
-    state_seq: u64,
-    refused_log: Limited,
-    expired_log: Limited,
-    link_log: Limited,
+    publish_log: RateLimit,
 }
 
-/// How a wait ended.
-enum Wake {
-    Stop,
-    Event(Event),
-    Closed,
-    Guard,
-    Tick,
-}
-
-/// A command block 128..=139: the guard's block with the sequence numbers and the timeout.
-fn block(seq: u16, b: &GuardBlock, timeout_ms: u16) -> [u16; regs::BLOCK_LEN as usize] {
-    let mut r = [0u16; regs::BLOCK_LEN as usize];
-    let at = |a: u16| usize::from(a - regs::SEQ_START);
-    r[at(regs::SEQ_START)] = seq;
-    r[at(regs::MODE)] = b.mode;
-    r[at(regs::LINEAR_X)..at(regs::LINEAR_X) + 6].copy_from_slice(&b.twist_registers());
-    r[at(regs::ACCELERATION)] = b.acceleration;
-    r[at(regs::SEQ_END)] = seq;
-    r[at(regs::TIMEOUT)] = timeout_ms;
-    r[at(regs::ANGULAR_ACCELERATION)] = b.angular_acceleration;
-    r
-}
-
-impl Link {
+impl LinkTask {
     fn now(&self) -> plyfollow_core::Instant {
         plyfollow_core::Instant::from_micros(self.origin.elapsed().as_micros() as u64)
     }
@@ -526,407 +444,114 @@ impl Link {
     }
 
     async fn run(mut self, mut events: mpsc::Receiver<Event>, mut stop: oneshot::Receiver<()>) -> (bool, Option<String>) {
-        let mut tick = tokio::time::interval(self.options.poll_period);
-        tick.set_missed_tick_behavior(MissedTickBehavior::Delay);
+        let mut stopping = false;
         loop {
-            if self.ctx.is_none() {
-                if !self.connect_loop(&mut events, &mut stop).await {
-                    break;
-                }
-                tick.reset_immediately();
-            }
-            let deadline = self.guard.poll_timeout().map(|t| self.at(t));
-            let wake = tokio::select! {
-                biased;
-                _ = &mut stop => Wake::Stop,
-                ev = events.recv() => ev.map_or(Wake::Closed, Wake::Event),
-                () = async { if let Some(d) = deadline { tokio::time::sleep_until(d).await } }, if deadline.is_some() => Wake::Guard,
-                _ = tick.tick() => Wake::Tick,
-            };
-            match wake {
-                Wake::Stop | Wake::Closed => break,
-                Wake::Event(ev) => {
-                    let ev = self.coalesce(ev, &mut events);
-                    for ev in ev {
-                        self.handle(ev);
-                    }
-                    self.flush().await;
-                }
-                Wake::Guard => self.flush().await,
-                Wake::Tick => self.poll().await,
-            }
-        }
-        self.shutdown(&mut events).await
-    }
-
-    /// The event and everything queued behind it, with all commands but the newest left out.
-    fn coalesce(&self, first: Event, events: &mut mpsc::Receiver<Event>) -> Vec<Event> {
-        let mut out = vec![first];
-        while let Ok(ev) = events.try_recv() {
-            out.push(ev);
-        }
-        let last_cmd = out.iter().rposition(|e| matches!(e, Event::Command(_)));
-        let mut kept = Vec::with_capacity(out.len());
-        for (i, ev) in out.into_iter().enumerate() {
-            if matches!(ev, Event::Command(_)) && Some(i) != last_cmd {
-                self.shared.count(|c| {
-                    c.commands_received += 1;
-                    c.commands_coalesced += 1;
-                });
-            } else {
-                kept.push(ev);
-            }
-        }
-        kept
-    }
-
-    fn handle(&mut self, ev: Event) {
-        match ev {
-            Event::Command(c) => {
-                self.shared.count(|k| k.commands_received += 1);
-                let now = self.now();
-                let verdict = self.guard.handle_command(now, wall_us(), &c);
-                self.verdict(verdict, Some(&c));
-            }
-            Event::Malformed(e) => {
-                self.shared.count(|c| c.commands_received += 1);
-                let verdict = self.guard.handle_malformed();
-                self.refused_log.warn(&format!("malformed JSON: {e}"));
-                self.verdict(verdict, None);
-            }
-            Event::Claim(id, alive) => self.claim(id, alive),
-        }
-    }
-
-    /// A claim appeared or was lost, as the guard takes it.
-    fn claim(&mut self, id: SessionId, alive: bool) {
-        let holder = self.guard.holder();
-        let now = self.now();
-        if self.guard.handle_claim(now, id, alive) {
-            debug!(session = %id, "ur bridge: the holder's control claim went away; waiting for the grace");
-        }
-        if self.guard.holder() != holder {
-            match self.guard.holder() {
-                Some(h) => info!(session = %h, "ur bridge: commands now from this session"),
-                None => info!("ur bridge: no control claim alive"),
-            }
-        } else if alive && self.guard.holder() != Some(id) {
-            warn!(session = %id, "ur bridge: a second control claim; its commands are refused");
-        }
-    }
-
-    fn verdict(&mut self, v: Verdict, c: Option<&TwistCommand>) {
-        match v {
-            Verdict::Accepted { write_at } => {
-                if write_at > self.now() {
-                    self.shared.count(|k| k.commands_paced += 1);
-                }
-            }
-            Verdict::Stop => debug!("ur bridge: the holder commands a stop"),
-            Verdict::LinkDown => self.shared.count(|k| k.commands_link_down += 1),
-            Verdict::Refused(r) => {
-                self.shared.count(|k| {
-                    k.commands_refused += 1;
-                    if !r.stops() {
-                        k.commands_foreign += 1;
-                    }
-                    if r == super::guard::Refusal::Expired {
-                        k.commands_expired += 1;
-                    }
-                });
-                let what = match c {
-                    Some(c) => format!("command {} from {}: {}", c.seq, c.session, r.text()),
-                    None => r.text().to_owned(),
-                };
-                if r == super::guard::Refusal::Expired {
-                    self.expired_log.warn(&what);
-                } else {
-                    self.refused_log.warn(&what);
-                }
-            }
-        }
-    }
-
-    /// Writes every block the guard has due now.
-    async fn flush(&mut self) {
-        while self.ctx.is_some() {
-            let now = self.now();
-            let polled = self.guard.poll_block(now);
-            let lost = self.guard.status().holder_lost;
-            if lost != self.holder_lost_seen {
-                self.holder_lost_seen = lost;
-                self.shared.count(|c| c.control_lost += 1);
-                warn!(
-                    grace_ms = self.options.claim_grace.as_millis(),
-                    "ur bridge: the holder's control claim went away and did not come back: stopping"
-                );
-            }
-            let Some((b, expired)) = polled else {
+            self.step().await;
+            if self.link.is_done() {
                 break;
-            };
-            if expired {
-                self.shared.count(|c| c.commands_expired += 1);
-                self.expired_log.warn("no newer command before the deadline: stopping");
             }
-            if self.write_block(&b).await {
-                let stopping = self.guard.status().stopping;
-                self.shared.count(|k| match (b.mode, stopping) {
-                    (0, _) => k.stop_blocks_written += 1,
-                    (_, true) => k.ramp_blocks_written += 1,
-                    (_, false) => k.commands_written += 1,
-                });
-            }
-        }
-    }
-
-    /// Writes registers 128–139 in one function-16 request with the next sequence number;
-    /// a failure drops the link.
-    async fn write_block(&mut self, b: &GuardBlock) -> bool {
-        let words = block(self.next_seq, b, self.options.command_timeout_ms);
-        let timeout = self.options.request_timeout;
-        let Some(ctx) = self.ctx.as_mut() else {
-            return false;
-        };
-        match request::write(ctx, regs::SEQ_START, &words, timeout).await {
-            Ok(()) => {
-                self.next_seq = self.next_seq.wrapping_add(1);
-                true
-            }
-            Err(e) => {
-                self.shared.count(|k| k.write_errors += 1);
-                self.lost(e).await;
-                false
-            }
-        }
-    }
-
-    async fn read(&mut self, first: u16, count: u16) -> Result<Vec<u16>, RequestError> {
-        let Some(ctx) = self.ctx.as_mut() else {
-            return Err(RequestError::new(
-                format!("reading {first}–{}", first + count - 1),
-                RequestFailure::NotConnected,
-            ));
-        };
-        request::read(ctx, first, count, self.options.request_timeout).await
-    }
-
-    async fn poll(&mut self) {
-        let stamp_us = wall_us();
-        let t0 = Instant::now();
-        let r = async {
-            let status = self.read(regs::LAST_SEQ, 2).await?;
-            let ur = self.read(regs::ROBOT_MODE, regs::JOINT_1 + 6 - regs::ROBOT_MODE).await?;
-            let revolutions = self.read(regs::JOINT_REVOLUTIONS_1, 6).await?;
-            let tcp = self.read(regs::TCP_X, 6).await?;
-            Ok::<_, RequestError>((status, ur, revolutions, tcp))
-        }
-        .await;
-        match r {
-            Ok((status, ur, revolutions, tcp)) => {
-                let at = |a: u16| ur[usize::from(a - regs::ROBOT_MODE)];
-                let guard = self.guard.status();
-                let s = &mut self.state;
-                s.stamp_us = stamp_us;
-                s.link = LinkState::Connected;
-                s.heartbeat_echo = status[0];
-                s.follower_status = status[1];
-                s.robot_mode = at(regs::ROBOT_MODE);
-                s.protective_stop = at(regs::PROTECTIVE_STOP) != 0;
-                s.emergency_stop = at(regs::EMERGENCY_STOP) != 0;
-                s.safety_mode = at(regs::SAFETY_MODE);
-                for (i, q) in s.joints.iter_mut().enumerate() {
-                    *q = codec::decode_joint(at(regs::JOINT_1 + i as u16), revolutions[i]);
+            let deadline = self.link.poll_timeout().map(|t| self.at(t));
+            tokio::select! {
+                biased;
+                _ = &mut stop, if !stopping => {
+                    stopping = true;
+                    self.link.request_stop(self.now());
                 }
-                for (i, p) in s.tcp_pose.iter_mut().enumerate() {
-                    let scale = if i < 3 { codec::POSITION_SCALE } else { codec::ANGLE_SCALE };
-                    *p = f64::from(codec::decode_signed(tcp[i])) / scale;
-                }
-                s.poll_us = t0.elapsed().as_micros() as u64;
-                s.last_error = None;
-                s.guard = guard;
-                self.shared.count(|c| c.polls += 1);
-                self.publish().await;
-            }
-            Err(e) => {
-                self.shared.count(|c| c.poll_errors += 1);
-                self.lost(e).await;
-            }
-        }
-    }
-
-    async fn publish(&mut self) {
-        self.state.seq = self.state_seq;
-        self.state_seq += 1;
-        match serde_json::to_vec(&self.state) {
-            Ok(bytes) => match self.publisher.put(bytes).await {
-                Ok(()) => self.shared.count(|c| c.states_published += 1),
-                Err(e) => self.link_log.warn(&format!("publishing robot/state: {e}")),
-            },
-            Err(e) => self.link_log.warn(&format!("encoding robot/state: {e}")),
-        }
-        *lock(&self.shared.last_state) = Some(self.state.clone());
-    }
-
-    /// Drops the connection after an error and says so on `robot/state`.
-    async fn lost(&mut self, e: RequestError) {
-        if let Some(mut ctx) = self.ctx.take() {
-            // Best effort and bounded: the peer may be gone.
-            let _ = tokio::time::timeout(self.options.request_timeout, ctx.disconnect()).await;
-        }
-        let e = crate::error_report(&e);
-        warn!(error = e, "ur bridge: link lost; reconnecting");
-        self.backoff = self.options.reconnect_min;
-        self.guard.handle_link_lost();
-        self.report_down(e).await;
-    }
-
-    async fn report_down(&mut self, error: String) {
-        self.state.link = LinkState::Reconnecting;
-        self.state.stamp_us = wall_us();
-        self.state.poll_us = 0;
-        self.state.last_error = Some(error);
-        self.state.guard = self.guard.status();
-        self.publish().await;
-    }
-
-    /// Connects, reads the follower's last sequence and writes mode 0; `false` if it was asked
-    /// to stop (or the event queue closed) meanwhile.
-    async fn connect_loop(&mut self, events: &mut mpsc::Receiver<Event>, stop: &mut oneshot::Receiver<()>) -> bool {
-        let mut first_try = !self.ever_connected;
-        loop {
-            if !first_try {
-                let sleep = tokio::time::sleep(self.backoff);
-                tokio::pin!(sleep);
-                loop {
-                    tokio::select! {
-                        biased;
-                        _ = &mut *stop => return false,
-                        ev = events.recv() => match ev {
-                            None => return false,
-                            // Claims are kept while the link is down; commands are judged (and
-                            // counted as link down).
-                            Some(ev) => self.handle(ev),
-                        },
-                        () = &mut sleep => break,
+                ev = events.recv(), if !stopping => match ev {
+                    Some(first) => {
+                        let mut batch = vec![first];
+                        while let Ok(ev) = events.try_recv() {
+                            batch.push(ev);
+                        }
+                        self.link.handle_events(self.now(), wall_us(), batch);
                     }
-                }
-            }
-            first_try = false;
-            match self.try_connect().await {
-                Ok(()) => {
-                    if self.ever_connected {
-                        self.shared.count(|c| c.reconnects += 1);
+                    None => {
+                        stopping = true;
+                        self.link.request_stop(self.now());
                     }
-                    self.ever_connected = true;
-                    info!(address = %self.options.address, next_seq = self.next_seq, "ur bridge: connected; mode 0 written");
-                    return true;
-                }
-                Err(e) => {
-                    self.shared.count(|c| c.connect_failures += 1);
-                    let e = crate::error_report(&e);
-                    self.link_log.warn(&e);
-                    self.ctx = None;
-                    self.guard.handle_link_lost();
-                    self.report_down(e).await;
-                    self.backoff = (self.backoff * 2).min(self.options.reconnect_max);
-                }
+                },
+                () = async { if let Some(d) = deadline { tokio::time::sleep_until(d).await } }, if deadline.is_some() => {}
             }
         }
-    }
-
-    /// One connection attempt: connect, read 140, write a mode-0 block.
-    async fn try_connect(&mut self) -> Result<(), RequestError> {
-        let timeout = self.options.request_timeout;
-        let address = self.options.address.clone();
-        let (_, ctx) = request::connect(&address, timeout).await?;
-        self.ctx = Some(ctx);
-        let last = self.read(regs::LAST_SEQ, 1).await?[0];
-        // Never repeat the follower's last consumed sequence (F0, F4).
-        self.next_seq = last.wrapping_add(1);
-        let now = self.now();
-        let b = self.guard.handle_connected(now);
-        let words = block(self.next_seq, &b, self.options.command_timeout_ms);
-        let Some(ctx) = self.ctx.as_mut() else {
-            return Err(RequestError::new("writing mode 0 after connecting", RequestFailure::NotConnected));
-        };
-        if let Err(e) = request::write(ctx, regs::SEQ_START, &words, timeout).await {
-            self.guard.handle_link_lost();
-            return Err(e);
-        }
-        self.next_seq = self.next_seq.wrapping_add(1);
-        self.shared.count(|k| k.stop_blocks_written += 1);
-        Ok(())
-    }
-
-    /// The end: the guard's stop ramp on the open connection (bounded by the guard's stop
-    /// bound), else a mode-0 block on a fresh connection (one attempt).
-    async fn shutdown(mut self, events: &mut mpsc::Receiver<Event>) -> (bool, Option<String>) {
         // Commands still queued are not executed any more.
         events.close();
-        if self.ctx.is_some() {
-            self.guard.request_stop();
-            let bound = Duration::from_micros(self.guard.limits().stop_bound_us());
-            let give_up = tokio::time::Instant::now() + bound;
-            while self.ctx.is_some() && !self.guard.at_rest() && tokio::time::Instant::now() < give_up {
-                match self.guard.poll_timeout() {
-                    Some(t) => tokio::time::sleep_until(self.at(t).min(give_up)).await,
-                    None => break,
-                }
-                self.flush().await;
-            }
-            if self.ctx.is_some() && self.guard.at_rest() {
-                self.disconnect().await;
-                return (true, None);
-            }
+        self.link.outcome()
+    }
+
+    /// Carries out every request the link has due, publishing as it goes.
+    async fn step(&mut self) {
+        while let Some(request) = self.link.poll_request(self.now(), wall_us()) {
+            self.carry(request).await;
+            self.publish().await;
         }
-        // Not connected, or the ramp did not end: one fresh attempt, which writes mode 0 first.
-        self.disconnect().await;
-        let r = self.try_connect().await;
-        self.disconnect().await;
-        match r {
-            Ok(()) => (true, None),
-            Err(e) => (false, Some(crate::error_report(&e))),
+        self.publish().await;
+        *lock(&self.shared.counters) = *self.link.counters();
+    }
+
+    async fn carry(&mut self, request: Request) {
+        let timeout = self.request_timeout;
+        let result = match request {
+            Request::Disconnect => {
+                if let Some(mut ctx) = self.ctx.take() {
+                    // Best effort and bounded: the peer may be gone.
+                    let _ = tokio::time::timeout(timeout, ctx.disconnect()).await;
+                }
+                return;
+            }
+            Request::Connect => match request::connect(&self.address, timeout).await {
+                Ok((_, ctx)) => {
+                    self.ctx = Some(ctx);
+                    Ok(Vec::new())
+                }
+                Err(e) => Err(e),
+            },
+            Request::Read { first, count } => match self.ctx.as_mut() {
+                Some(ctx) => request::read(ctx, first, count, timeout).await,
+                None => Err(not_connected(format!("reading {first}–{}", first + count - 1))),
+            },
+            Request::WriteBlock(words) => match self.ctx.as_mut() {
+                Some(ctx) => request::write(ctx, regs::SEQ_START, &words, timeout).await.map(|()| Vec::new()),
+                None => Err(not_connected("writing the command block".to_owned())),
+            },
+        };
+        let (now, wall) = (self.now(), wall_us());
+        match (request, result) {
+            (_, Err(e)) => self.link.handle_answer(now, wall, Answer::Failed(e)),
+            (Request::Connect, Ok(_)) => self.link.handle_answer(now, wall, Answer::Connected),
+            (Request::Read { .. }, Ok(words)) => self.link.handle_answer(now, wall, Answer::Registers(&words)),
+            (_, Ok(_)) => self.link.handle_answer(now, wall, Answer::Written),
         }
     }
 
-    async fn disconnect(&mut self) {
-        if let Some(mut ctx) = self.ctx.take() {
-            let _ = tokio::time::timeout(self.options.request_timeout, ctx.disconnect()).await;
+    /// Publishes what the link has for `robot/state`.
+    async fn publish(&mut self) {
+        while let Some(state) = self.link.poll_publish() {
+            match serde_json::to_vec(&state) {
+                Ok(bytes) => match self.publisher.put(bytes).await {
+                    Ok(()) => self.link.counters_mut().states_published += 1,
+                    Err(e) => self.warn_publish(&format!("publishing robot/state: {e}")),
+                },
+                Err(e) => self.warn_publish(&format!("encoding robot/state: {e}")),
+            }
+            *lock(&self.shared.last_state) = Some(state);
         }
     }
+
+    fn warn_publish(&mut self, message: &str) {
+        if let Some(suppressed) = self.publish_log.due() {
+            warn!(suppressed, "ur bridge: {message}");
+        }
+    }
+}
+
+fn not_connected(what: String) -> RequestError {
+    RequestError::new(what, RequestFailure::NotConnected)
 }
 
 #[cfg(test)]
 mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
-
-    #[test]
-    fn blocks_carry_both_sequence_numbers_the_timeout_and_both_accelerations() {
-        let b = GuardBlock {
-            mode: 1,
-            twist: [1000, -500, 0, 0, 0, -2000],
-            acceleration: 500,
-            angular_acceleration: 1000,
-        };
-        assert_eq!(
-            block(7, &b, 100),
-            [
-                7,
-                1,
-                1000,
-                (-500i16).cast_unsigned(),
-                0,
-                0,
-                0,
-                (-2000i16).cast_unsigned(),
-                500,
-                7,
-                100,
-                1000
-            ]
-        );
-    }
 
     #[test]
     fn options_are_checked() {

@@ -1,6 +1,6 @@
 //! The UR bridge (docs/design.md §5): the register codec, the register addresses, the command
-//! [`guard`], and the [`UrBridge`] node that links `control/command` and `robot/state` to a UR
-//! controller's Modbus TCP server.
+//! [`guard`], the bridge's sans-IO [`link`], and the [`UrBridge`] node that links
+//! `control/command` and `robot/state` to a UR controller's Modbus TCP server.
 //!
 //! The bridge polls, in four function-3 requests per period, 140–141 (the follower's last
 //! sequence and status), 258–275 (robot mode, stops, safety mode, joint angles), 320–325 (joint
@@ -13,6 +13,7 @@ mod bridge;
 pub mod check;
 pub mod codec;
 pub mod guard;
+pub mod link;
 pub mod request;
 
 pub use bridge::{BridgeCounters, BridgeError, BridgeReport, MIN_POLL_RATE_HZ, UrBridge, UrBridgeOptions};

@@ -34,6 +34,10 @@ pub enum RequestFailure {
     /// There is no connection to send it on.
     #[error("not connected")]
     NotConnected,
+    /// The answer does not fit the request (the answer, formatted): a bug in whatever carries
+    /// the bridge's requests.
+    #[error("an answer that does not fit the request: {0}")]
+    Mismatch(String),
 }
 
 /// A failed request: which one, and why.

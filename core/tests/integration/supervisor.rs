@@ -2,7 +2,7 @@
 //! the flange→R lever arm and parameter files.
 #![allow(clippy::unwrap_used)]
 
-mod common;
+use crate::common;
 
 use common::{estimate, flange_to_r, initial_flange, robot_state};
 use nalgebra::Vector3;

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use plyfollow_io::estimator::{Estimator, EstimatorError};
 
-mod common;
+use crate::common;
 use common::{MEMBERS, close, expected, fixtures};
 
 /// A depth image whose mean is `mean`, alternating ±0.25 around it (dyadic means keep the

@@ -4,7 +4,7 @@
 //! status reports rate and latency.
 #![allow(clippy::unwrap_used)]
 
-mod common;
+use crate::common;
 
 use std::time::{Duration, Instant};
 

@@ -2,7 +2,7 @@
 //! scheduled faults, and the configuration's error messages.
 #![allow(clippy::unwrap_used)]
 
-mod common;
+use crate::common;
 
 use plyfollow_core::Deformation;
 use plyfollow_io::DepthPixels;

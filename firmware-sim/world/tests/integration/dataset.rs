@@ -2,7 +2,7 @@
 //! counts, resuming after an interruption, and refusing to mix settings.
 #![allow(clippy::unwrap_used)]
 
-mod common;
+use crate::common;
 
 use std::collections::BTreeMap;
 use std::fs;

@@ -2,7 +2,7 @@
 //! person moves along a scripted path, the estimate is the true relative pose, delayed and noisy.
 #![allow(clippy::unwrap_used)]
 
-mod common;
+use crate::common;
 
 use common::{World, flange_to_r, ramp};
 use nalgebra::Vector3;

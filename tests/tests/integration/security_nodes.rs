@@ -4,7 +4,7 @@
 //! and commands flow; a monitor-certificate client's follow commands never reach the robot,
 //! while the same command from a control-certificate client moves it.
 //!
-//! (`io/tests/security.rs` checks the rules one by one with plain sessions.)
+//! (`io/tests/integration/security.rs` checks the rules one by one with plain sessions.)
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 

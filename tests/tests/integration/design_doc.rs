@@ -167,7 +167,7 @@ fn every_zenoh_key_is_in_the_document() {
     for name in pub_self_methods(&repo_file("io/src/keys.rs")) {
         if !called.contains(name.as_str()) {
             missing.push(format!(
-                "the key of Keys::{name} (add it to key_tails in tests/tests/design_doc.rs)"
+                "the key of Keys::{name} (add it to key_tails in tests/tests/integration/design_doc.rs)"
             ));
         }
     }
@@ -239,7 +239,9 @@ fn every_register_is_in_the_map() {
     let listed: BTreeSet<&str> = REGISTERS.iter().map(|(n, _)| *n).chain(["BLOCK_LEN"]).collect();
     for name in regs_constants(&repo_file("io/src/ur/mod.rs")) {
         if !listed.contains(name.as_str()) {
-            missing.push(format!("regs::{name} (add it to REGISTERS in tests/tests/design_doc.rs)"));
+            missing.push(format!(
+                "regs::{name} (add it to REGISTERS in tests/tests/integration/design_doc.rs)"
+            ));
         }
     }
     report("registers", &missing);

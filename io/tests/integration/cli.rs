@@ -3,7 +3,7 @@
 //! bad input is a clear error naming the file, and `plyfollow bench estimator` reports.
 #![allow(clippy::unwrap_used)]
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 use std::process::{Command, Output};

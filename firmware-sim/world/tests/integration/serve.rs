@@ -1,7 +1,7 @@
 //! `serve` against the wall clock: real Modbus TCP and real Zenoh on loopback.
 #![allow(clippy::unwrap_used)]
 
-mod common;
+use crate::common;
 
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
