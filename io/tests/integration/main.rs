@@ -10,6 +10,7 @@ mod common;
 mod control_node;
 mod estimator;
 mod guard;
+mod link;
 mod perception;
 mod security;
 mod zenoh_loopback;
