@@ -29,14 +29,14 @@ use zenoh::sample::SampleKind;
 
 use super::codec;
 use super::guard::GuardLimits;
-use super::link::{Answer, Event, Link, Request};
+use super::link::{Answer, Event, Limited, Link, Request};
 use super::regs;
 use super::request::{self, RequestError, RequestFailure};
 use crate::clock::wall_us;
 use crate::keys::Keys;
 use crate::msg::control::{SessionId, TwistCommand};
 use crate::msg::robot::RobotState;
-use crate::util::{RateLimit, lock};
+use crate::util::lock;
 
 /// The slowest poll rate accepted, Hz.
 pub const MIN_POLL_RATE_HZ: f64 = 50.0;
@@ -344,7 +344,7 @@ impl UrBridge {
             shared: shared.clone(),
             publisher,
             ctx: None,
-            publish_log: RateLimit::new(),
+            publish_log: Limited::new("link"),
         };
         let task = tokio::spawn(task.run(events_rx, stop_rx));
         Ok(UrBridge {
@@ -431,7 +431,7 @@ struct LinkTask {
     shared: Arc<Shared>,
     publisher: zenoh::pubsub::Publisher<'static>,
     ctx: Option<Context>,
-    publish_log: RateLimit,
+    publish_log: Limited,
 }
 
 impl LinkTask {
@@ -529,17 +529,11 @@ impl LinkTask {
             match serde_json::to_vec(&state) {
                 Ok(bytes) => match self.publisher.put(bytes).await {
                     Ok(()) => self.link.counters_mut().states_published += 1,
-                    Err(e) => self.warn_publish(&format!("publishing robot/state: {e}")),
+                    Err(e) => self.publish_log.warn(&format!("publishing robot/state: {e}")),
                 },
-                Err(e) => self.warn_publish(&format!("encoding robot/state: {e}")),
+                Err(e) => self.publish_log.warn(&format!("encoding robot/state: {e}")),
             }
             *lock(&self.shared.last_state) = Some(state);
-        }
-    }
-
-    fn warn_publish(&mut self, message: &str) {
-        if let Some(suppressed) = self.publish_log.due() {
-            warn!(suppressed, "ur bridge: {message}");
         }
     }
 }

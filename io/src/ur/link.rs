@@ -137,21 +137,21 @@ enum Flight {
     Write { mode: u16, stopping: bool },
 }
 
-/// One kind of problem, logged at most once a second.
-struct Limited {
+/// One kind of problem, logged at most once a second (the bridge's shell uses it too).
+pub(super) struct Limited {
     what: &'static str,
     rate: RateLimit,
 }
 
 impl Limited {
-    fn new(what: &'static str) -> Limited {
+    pub(super) fn new(what: &'static str) -> Limited {
         Limited {
             what,
             rate: RateLimit::new(),
         }
     }
 
-    fn warn(&mut self, message: &str) {
+    pub(super) fn warn(&mut self, message: &str) {
         if let Some(suppressed) = self.rate.due() {
             warn!(suppressed, "ur bridge: {}: {message}", self.what);
         }
