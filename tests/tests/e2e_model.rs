@@ -46,7 +46,8 @@ async fn with_the_shipped_model_the_robot_follows_each_motion_and_the_ply_return
             );
             assert!(
                 within_rest(d, reference),
-                "after the {what}: the true deformation {d:?} is not within 2 cm / 3° of the reference {reference:?} (errors {e:?})"
+                "after the {what}: the true deformation {d:?} is not within 2 cm / 3° of the reference {reference:?} (errors {e:?}); {}",
+                r.timing()
             );
             let moved = r.tcp.last().unwrap().1[axis] - start[axis];
             assert!(

@@ -16,6 +16,7 @@
 //! No reading is 0 (16UC1) or NaN (32FC1).
 
 use thiserror::Error;
+use zerocopy::{FromBytes, Immutable, IntoBytes};
 
 /// The Zenoh encoding string of a depth frame.
 pub const DEPTH_FRAME_ENCODING: &str = "application/octet-stream;plyfollow/DepthFrame/1";
@@ -147,8 +148,8 @@ impl DepthFrame {
         out.extend_from_slice(&self.height.to_le_bytes());
         out.push(self.pixels.encoding());
         match &self.pixels {
-            DepthPixels::Millimetres(p) => p.iter().for_each(|v| out.extend_from_slice(&v.to_le_bytes())),
-            DepthPixels::Metres(p) => p.iter().for_each(|v| out.extend_from_slice(&v.to_le_bytes())),
+            DepthPixels::Millimetres(p) => extend_le(&mut out, p, |v| v.to_le_bytes()),
+            DepthPixels::Metres(p) => extend_le(&mut out, p, |v| v.to_le_bytes()),
         }
         Ok(out)
     }
@@ -186,9 +187,9 @@ impl DepthFrame {
             });
         }
         let pixels = if encoding == 1 {
-            DepthPixels::Millimetres(body.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect())
+            DepthPixels::Millimetres(from_le(body, u16::from_le_bytes))
         } else {
-            DepthPixels::Metres(body.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+            DepthPixels::Metres(from_le(body, f32::from_le_bytes))
         };
         Ok(DepthFrame {
             seq,
@@ -202,6 +203,33 @@ impl DepthFrame {
 
 fn bytes_per_pixel(encoding: u8) -> usize {
     if encoding == 1 { 2 } else { 4 }
+}
+
+/// Appends the pixels little-endian. A frame is a megabyte: on a little-endian machine (every
+/// target we build for) this is one copy, where a per-pixel loop was most of the SIL cell's CPU
+/// in an unoptimised build.
+fn extend_le<T: IntoBytes + Immutable, const N: usize>(out: &mut Vec<u8>, pixels: &[T], to_le_bytes: fn(&T) -> [u8; N]) {
+    if cfg!(target_endian = "little") {
+        out.extend_from_slice(pixels.as_bytes());
+    } else {
+        pixels.iter().for_each(|v| out.extend_from_slice(&to_le_bytes(v)));
+    }
+}
+
+/// The pixels of `body`, little-endian (its length already checked: a whole number of pixels).
+fn from_le<T: FromBytes + IntoBytes + Copy, const N: usize>(body: &[u8], from_le_bytes: fn([u8; N]) -> T) -> Vec<T> {
+    if cfg!(target_endian = "little") {
+        let mut v = vec![T::new_zeroed(); body.len() / N];
+        v.as_mut_bytes().copy_from_slice(body);
+        return v;
+    }
+    body.chunks_exact(N)
+        .map(|c| {
+            let mut b = [0u8; N];
+            b.copy_from_slice(c);
+            from_le_bytes(b)
+        })
+        .collect()
 }
 
 fn check_size(width: u32, height: u32) -> Result<usize, FrameError> {
@@ -254,6 +282,24 @@ mod tests {
         assert_eq!(u32::from_le_bytes([bytes[26], bytes[27], bytes[28], bytes[29]]), 2);
         assert_eq!(bytes[30], 1);
         assert_eq!(u16::from_le_bytes([bytes[31 + 6], bytes[31 + 7]]), 1000);
+    }
+
+    proptest::proptest! {
+        /// The bulk pixel copy against the layout written out pixel by pixel.
+        #[test]
+        fn pixels_are_little_endian_row_major(mm in proptest::collection::vec(proptest::num::u16::ANY, 6), m in proptest::collection::vec(proptest::num::f32::ANY, 6)) {
+            let f = DepthFrame { pixels: DepthPixels::Millimetres(mm.clone()), ..frame() };
+            let bytes = f.encode().unwrap();
+            let want: Vec<u8> = mm.iter().flat_map(|v| v.to_le_bytes()).collect();
+            proptest::prop_assert_eq!(&bytes[HEADER_LEN..], &want[..]);
+            proptest::prop_assert_eq!(DepthFrame::decode(&bytes).unwrap(), f);
+            let g = DepthFrame { pixels: DepthPixels::Metres(m.clone()), ..frame() };
+            let bytes = g.encode().unwrap();
+            let want: Vec<u8> = m.iter().flat_map(|v| v.to_le_bytes()).collect();
+            proptest::prop_assert_eq!(&bytes[HEADER_LEN..], &want[..]);
+            let DepthPixels::Metres(back) = DepthFrame::decode(&bytes).unwrap().pixels else { panic!("not metres") };
+            proptest::prop_assert!(back.iter().zip(&m).all(|(a, b)| a.to_bits() == b.to_bits()));
+        }
     }
 
     #[test]
