@@ -22,7 +22,7 @@ use tracing::{info, warn};
 
 use crate::truth_estimator::{TruthEstimator, TruthOptions};
 use plyfollow_world::config::{Resolved, SimConfig};
-use plyfollow_world::person::Scenario;
+use plyfollow_world::person::{PersonScript, Scenario};
 use plyfollow_world::serve::{ServeError, ServeOptions, ServeReport, serve};
 use plyfollow_world::ur::Fault;
 
@@ -201,9 +201,90 @@ impl std::fmt::Display for Delivery {
     }
 }
 
+/// A key of the cell that the recorder reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Topic {
+    /// `sim/truth`.
+    Truth,
+    /// `perception/estimate`.
+    Estimate,
+    /// `control/command`.
+    Command,
+    /// `control/status`.
+    Status,
+    /// `robot/state`.
+    RobotState,
+}
+
+impl Topic {
+    /// Every key the recorder reads.
+    pub const ALL: [Topic; 5] = [Topic::Truth, Topic::Estimate, Topic::Command, Topic::Status, Topic::RobotState];
+
+    /// The key in the cell `keys`.
+    pub fn key(self, keys: &Keys) -> String {
+        match self {
+            Topic::Truth => keys.sim_truth(),
+            Topic::Estimate => keys.perception_estimate(),
+            Topic::Command => keys.control_command(),
+            Topic::Status => keys.control_status(),
+            Topic::RobotState => keys.robot_state(),
+        }
+    }
+}
+
 impl Record {
     fn t(&self, stamp_us: u64) -> f64 {
         (stamp_us as f64 - self.t0_us as f64) * 1e-6
+    }
+
+    /// A sample on `topic` received at `recv_us` (UNIX µs); one that does not decode is counted
+    /// in `malformed`.
+    pub fn observe(&mut self, topic: Topic, payload: &[u8], recv_us: u64) {
+        fn decode<T: serde::de::DeserializeOwned>(r: &mut Record, payload: &[u8]) -> Option<T> {
+            let v = serde_json::from_slice(payload).ok();
+            if v.is_none() {
+                r.malformed += 1;
+            }
+            v
+        }
+        let recv = self.t(recv_us);
+        match topic {
+            Topic::Truth => {
+                if let Some(t) = decode::<SimTruth>(self, payload) {
+                    let at = self.t(t.stamp_us);
+                    self.truth.push((at, t.deformation));
+                    self.tcp.push((at, t.tcp_pose));
+                }
+            }
+            Topic::Estimate => {
+                if let Some(e) = decode::<Estimate>(self, payload) {
+                    self.estimates.push((self.t(e.captured_stamp_us), recv, e));
+                }
+            }
+            Topic::Command => {
+                if let Some(c) = decode::<TwistCommand>(self, payload) {
+                    let at = self.t(c.stamp_us);
+                    self.command_timing.seen(at, recv);
+                    self.commands.push((at, c));
+                }
+            }
+            Topic::Status => {
+                if let Some(c) = decode::<ControlStatus>(self, payload) {
+                    self.statuses.push((self.t(c.stamp_us), c));
+                }
+            }
+            Topic::RobotState => {
+                if let Some(c) = decode::<RobotState>(self, payload) {
+                    let at = self.t(c.stamp_us);
+                    self.robot_timing.seen(at, recv);
+                    if self.robot.len() >= 2000 {
+                        self.robot.drain(..1000);
+                    }
+                    self.robot.push((at, c));
+                    self.robot_count += 1;
+                }
+            }
+        }
     }
 
     /// The last control status.
@@ -256,6 +337,59 @@ enum Perception {
     Truth(TruthEstimator),
 }
 
+/// What a cell is built from (both kinds: [`SilCell`] and
+/// [`VirtualCell`](crate::virtual_cell::VirtualCell)).
+pub(crate) struct CellSpec<'a> {
+    pub(crate) config: &'a Path,
+    pub(crate) scenario: Option<&'a str>,
+    pub(crate) cell: Option<&'a str>,
+    pub(crate) render: bool,
+    pub(crate) edit: Option<fn(&mut Config, &mut SimConfig)>,
+}
+
+/// The two sides of a cell's configuration, checked, and the person's script.
+pub(crate) struct Prepared {
+    pub(crate) loaded: Loaded,
+    pub(crate) sim: Resolved,
+    pub(crate) script: PersonScript,
+    pub(crate) scenario_s: f64,
+}
+
+impl CellSpec<'_> {
+    /// Reads and checks the configuration; `adjust` sees both sides before the spec's `edit`.
+    pub(crate) fn prepare(&self, adjust: impl FnOnce(&mut Config, &mut SimConfig)) -> Result<Prepared, CellError> {
+        let path = self.config;
+        let text = std::fs::read_to_string(path).map_err(|source| plyfollow_world::config::ConfigError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
+        let sim = SimConfig::parse(&text, path)?;
+        let loaded = Config::parse(&text, path)?;
+        let (mut config, mut sim_cfg) = (loaded.config, sim.config);
+        if let Some(cell) = self.cell {
+            config.cell = cell.to_owned();
+        }
+        sim_cfg.cell = config.cell.clone();
+        if let Some(s) = self.scenario {
+            sim_cfg.scenario = s.to_owned();
+        }
+        adjust(&mut config, &mut sim_cfg);
+        sim_cfg.camera.render = self.render;
+        if let Some(edit) = self.edit {
+            edit(&mut config, &mut sim_cfg);
+        }
+        let loaded = config.check(path)?;
+        let sim = sim_cfg.resolve(path)?;
+        let scenario = Scenario::load(&sim.scenarios_dir, &sim.config.scenario)?;
+        Ok(Prepared {
+            scenario_s: scenario.duration_s(),
+            script: scenario.script()?,
+            loaded,
+            sim,
+        })
+    }
+}
+
 /// The running cell.
 pub struct SilCell {
     /// The plyfollow side of the configuration.
@@ -284,45 +418,37 @@ fn node_err<E: Into<Box<dyn std::error::Error + Send + Sync>>>(node: &'static st
 impl SilCell {
     /// Starts the simulator, then perception, the control node and the bridge, and the recorder.
     pub async fn start(opts: CellOptions) -> Result<SilCell, CellError> {
-        let text = std::fs::read_to_string(&opts.config).map_err(|source| plyfollow_world::config::ConfigError::Read {
-            path: opts.config.clone(),
-            source,
-        })?;
-        let sim = SimConfig::parse(&text, &opts.config)?;
-        let loaded = Config::parse(&text, &opts.config)?;
-        let (mut config, mut sim_cfg) = (loaded.config, sim.config);
-        if let Some(cell) = &opts.cell {
-            config.cell = cell.clone();
-        }
-        sim_cfg.cell = config.cell.clone();
-        if let Some(s) = &opts.scenario {
-            sim_cfg.scenario = s.clone();
-        }
         let modbus = match opts.modbus.as_deref() {
             Some("auto") => Some(format!("127.0.0.1:{}", free_port().map_err(node_err("modbus"))?)),
             Some(a) => Some(a.to_owned()),
             None => None,
         };
-        if let Some(a) = &modbus {
-            config.ur.address = a.clone();
-            sim_cfg.robot.listen = a.clone();
-        } else if config.ur.address != sim_cfg.robot.listen {
-            warn!(
-                ur = config.ur.address,
-                sim = sim_cfg.robot.listen,
-                "ur.address and sim.robot.listen differ: the bridge will not reach the simulator"
-            );
-        }
-        sim_cfg.camera.render = opts.render.unwrap_or(matches!(opts.estimator, EstimatorChoice::Model(_)));
-        if let Some(edit) = opts.edit {
-            edit(&mut config, &mut sim_cfg);
-        }
-        let loaded = config.check(&opts.config)?;
-        let sim = sim_cfg.resolve(&opts.config)?;
+        let render = opts.render.unwrap_or(matches!(opts.estimator, EstimatorChoice::Model(_)));
+        let spec = CellSpec {
+            config: &opts.config,
+            scenario: opts.scenario.as_deref(),
+            cell: opts.cell.as_deref(),
+            render,
+            edit: opts.edit,
+        };
+        let Prepared {
+            loaded,
+            sim,
+            script,
+            scenario_s,
+        } = spec.prepare(|config, sim_cfg| {
+            if let Some(a) = &modbus {
+                config.ur.address = a.clone();
+                sim_cfg.robot.listen = a.clone();
+            } else if config.ur.address != sim_cfg.robot.listen {
+                warn!(
+                    ur = config.ur.address,
+                    sim = sim_cfg.robot.listen,
+                    "ur.address and sim.robot.listen differ: the bridge will not reach the simulator"
+                );
+            }
+        })?;
         let keys = loaded.keys.clone();
-        let scenario = Scenario::load(&sim.scenarios_dir, &sim.config.scenario)?;
-        let scenario_s = scenario.duration_s();
-        let script = scenario.script()?;
 
         // The model loads before anything starts, so a bad one stops nothing.
         let model = match &opts.estimator {
@@ -591,102 +717,16 @@ async fn start_recorder(
 ) -> Result<Vec<zenoh::pubsub::Subscriber<()>>, CellError> {
     use plyfollow_io::util::lock;
     let mut subs = Vec::new();
-    let zerr = CellError::Zenoh;
-    let r = record.clone();
-    subs.push(
-        session
-            .declare_subscriber(keys.sim_truth())
-            .callback(move |s| {
-                let mut r = lock(&r);
-                match serde_json::from_slice::<SimTruth>(&s.payload().to_bytes()) {
-                    Ok(t) => {
-                        let at = r.t(t.stamp_us);
-                        r.truth.push((at, t.deformation));
-                        r.tcp.push((at, t.tcp_pose));
-                    }
-                    Err(_) => r.malformed += 1,
-                }
-            })
-            .await
-            .map_err(zerr)?,
-    );
-    let r = record.clone();
-    subs.push(
-        session
-            .declare_subscriber(keys.perception_estimate())
-            .callback(move |s| {
-                let now = wall_us();
-                let mut r = lock(&r);
-                match serde_json::from_slice::<Estimate>(&s.payload().to_bytes()) {
-                    Ok(e) => {
-                        let (at, recv) = (r.t(e.captured_stamp_us), r.t(now));
-                        r.estimates.push((at, recv, e));
-                    }
-                    Err(_) => r.malformed += 1,
-                }
-            })
-            .await
-            .map_err(zerr)?,
-    );
-    let r = record.clone();
-    subs.push(
-        session
-            .declare_subscriber(keys.control_command())
-            .callback(move |s| {
-                let now = wall_us();
-                let mut r = lock(&r);
-                match serde_json::from_slice::<TwistCommand>(&s.payload().to_bytes()) {
-                    Ok(c) => {
-                        let (at, recv) = (r.t(c.stamp_us), r.t(now));
-                        r.command_timing.seen(at, recv);
-                        r.commands.push((at, c));
-                    }
-                    Err(_) => r.malformed += 1,
-                }
-            })
-            .await
-            .map_err(zerr)?,
-    );
-    let r = record.clone();
-    subs.push(
-        session
-            .declare_subscriber(keys.control_status())
-            .callback(move |s| {
-                let mut r = lock(&r);
-                match serde_json::from_slice::<ControlStatus>(&s.payload().to_bytes()) {
-                    Ok(c) => {
-                        let at = r.t(c.stamp_us);
-                        r.statuses.push((at, c));
-                    }
-                    Err(_) => r.malformed += 1,
-                }
-            })
-            .await
-            .map_err(zerr)?,
-    );
-    let r = record;
-    subs.push(
-        session
-            .declare_subscriber(keys.robot_state())
-            .callback(move |s| {
-                let now = wall_us();
-                let mut r = lock(&r);
-                match serde_json::from_slice::<RobotState>(&s.payload().to_bytes()) {
-                    Ok(c) => {
-                        let (at, recv) = (r.t(c.stamp_us), r.t(now));
-                        r.robot_timing.seen(at, recv);
-                        if r.robot.len() >= 2000 {
-                            r.robot.drain(..1000);
-                        }
-                        r.robot.push((at, c));
-                        r.robot_count += 1;
-                    }
-                    Err(_) => r.malformed += 1,
-                }
-            })
-            .await
-            .map_err(zerr)?,
-    );
+    for topic in Topic::ALL {
+        let r = record.clone();
+        subs.push(
+            session
+                .declare_subscriber(topic.key(keys))
+                .callback(move |s| lock(&r).observe(topic, &s.payload().to_bytes(), wall_us()))
+                .await
+                .map_err(CellError::Zenoh)?,
+        );
+    }
     Ok(subs)
 }
 

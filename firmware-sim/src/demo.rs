@@ -219,11 +219,16 @@ impl Summary {
             "estimates: {:.1} /s · capture→estimate {:.1} ms median, {:.1} p99 · capture→command {:.1} ms median, {:.1} p99",
             self.estimate_rate_hz, e.p50, e.p99, c.p50, c.p99
         );
-        let _ = writeln!(
-            o,
-            "control loop: period {:.0} µs mean · lateness p99 {:.0} µs, max {:.0} µs · {} overruns · {} commands",
-            self.loop_period_mean_us, self.loop_lateness_p99_us, self.loop_lateness_max_us, self.loop_overruns, self.commands
-        );
+        if self.loop_period_mean_us > 0.0 {
+            let _ = writeln!(
+                o,
+                "control loop: period {:.0} µs mean · lateness p99 {:.0} µs, max {:.0} µs · {} overruns · {} commands",
+                self.loop_period_mean_us, self.loop_lateness_p99_us, self.loop_lateness_max_us, self.loop_overruns, self.commands
+            );
+        } else {
+            // In virtual time every tick is on time by construction: no timing to report.
+            let _ = writeln!(o, "control loop: not timed (virtual time) · {} commands", self.commands);
+        }
         o
     }
 }
@@ -394,6 +399,9 @@ pub enum DemoError {
     /// The cell failed.
     #[error(transparent)]
     Cell(#[from] crate::cell::CellError),
+    /// The virtual cell failed.
+    #[error(transparent)]
+    Virtual(#[from] crate::virtual_cell::VirtualError),
     /// The plot failed.
     #[error(transparent)]
     Plot(#[from] PlotError),
@@ -419,12 +427,7 @@ pub async fn run_demo(opts: crate::cell::CellOptions, out: &Path, progress: bool
     let estimator = match &opts.estimator {
         EstimatorChoice::Model(Some(d)) => format!("model {}", d.display()),
         EstimatorChoice::Model(None) => "model (perception.model)".to_owned(),
-        EstimatorChoice::Truth(t) => format!(
-            "TRUTH STAND-IN (test only: true state + {:.0} ms, σ {:.1} mm / {:.2}°)",
-            t.delay.as_secs_f64() * 1e3,
-            t.noise_m * 1e3,
-            t.noise_rad.to_degrees()
-        ),
+        EstimatorChoice::Truth(t) => truth_words(t),
     };
     let cell = SilCell::start(opts).await?;
     let scenario = cell.sim.config.scenario.clone();
@@ -474,17 +477,33 @@ pub async fn run_demo(opts: crate::cell::CellOptions, out: &Path, progress: bool
     }
     bar.finish_and_clear();
     let (record, _report) = cell.shutdown().await?;
+    let summary = report(&record, &scenario, &estimator, reference, out)?;
+    enabled?;
+    Ok(summary)
+}
+
+fn truth_words(t: &crate::truth_estimator::TruthOptions) -> String {
+    format!(
+        "TRUTH STAND-IN (test only: true state + {:.0} ms, σ {:.1} mm / {:.2}°)",
+        t.delay.as_secs_f64() * 1e3,
+        t.noise_m * 1e3,
+        t.noise_rad.to_degrees()
+    )
+}
+
+/// The summary (printed and written) and the plot of a finished run.
+fn report(record: &Record, scenario: &str, estimator: &str, reference: Deformation, out: &Path) -> Result<Summary, DemoError> {
     let from_s = record
         .statuses
         .iter()
         .find(|s| s.1.mode == Mode::Following)
         .map(|s| s.0)
         .unwrap_or(0.0);
-    let summary = summarise(&record, from_s, &scenario, &estimator, reference);
+    let summary = summarise(record, from_s, scenario, estimator, reference);
     let text = summary.to_text();
     print!("{text}");
     let png = out.join(format!("demo-{scenario}.png"));
-    plot(&record, &format!("plyfollow-sim demo · {scenario} · {estimator}"), reference, &png)?;
+    plot(record, &format!("plyfollow-sim demo · {scenario} · {estimator}"), reference, &png)?;
     let write = |name: String, bytes: Vec<u8>| {
         let p = out.join(name);
         std::fs::write(&p, bytes).map_err(|source| DemoError::Write { path: p, source })
@@ -495,6 +514,34 @@ pub async fn run_demo(opts: crate::cell::CellOptions, out: &Path, progress: bool
         serde_json::to_vec_pretty(&summary).unwrap_or_default(),
     )?;
     println!("plot: {}", png.display());
-    enabled?;
+    Ok(summary)
+}
+
+/// The demo in virtual time ([`VirtualCell`](crate::virtual_cell::VirtualCell)): the same
+/// scenario, operator, summary and plot, as fast as the machine goes, the same on every run of a
+/// seed. Prints how much faster than real time it ran.
+pub fn run_virtual_demo(opts: crate::virtual_cell::VirtualOptions, out: &Path) -> Result<Summary, DemoError> {
+    std::fs::create_dir_all(out).map_err(|source| DemoError::Write {
+        path: out.to_owned(),
+        source,
+    })?;
+    let started = std::time::Instant::now();
+    let estimator = format!("{} · virtual time, seed {}", truth_words(&opts.truth), opts.seed);
+    let mut cell = crate::virtual_cell::VirtualCell::new(opts)?;
+    let scenario = cell.sim.config.scenario.clone();
+    let reference = cell.config.config.core.reference;
+    let end_s = cell.scenario_s + 0.5;
+    let enabled = cell.enable(5.0)?;
+    if !enabled {
+        tracing::warn!("the control node did not start following within 5 s of virtual time");
+    }
+    cell.run_until(end_s)?;
+    let wall = started.elapsed().as_secs_f64();
+    let summary = report(cell.record(), &scenario, &estimator, reference, out)?;
+    println!(
+        "virtual time: {end_s:.1} s in {wall:.2} s of wall time ({:.0}× real time); replay: --virtual-time --seed {}",
+        end_s / wall.max(1e-9),
+        cell.seed()
+    );
     Ok(summary)
 }

@@ -5,7 +5,10 @@
 //!   recorder.
 //! - [`demo`] — `plyfollow-sim demo`: a scenario, a summary, a plot.
 //! - [`truth_estimator`] — the truth stand-in for perception (a test stand-in, not a model).
+//! - [`virtual_cell`] — [`virtual_cell::VirtualCell`], the same closed loop in virtual time,
+//!   deterministic (the nodes' state machines joined by a seeded transport).
 
 pub mod cell;
 pub mod demo;
 pub mod truth_estimator;
+pub mod virtual_cell;

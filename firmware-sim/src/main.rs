@@ -18,6 +18,7 @@ use plyfollow_io::logs::LogDefault;
 use plyfollow_sim::cell::{CellOptions, EstimatorChoice};
 use plyfollow_sim::demo;
 use plyfollow_sim::truth_estimator::TruthOptions;
+use plyfollow_sim::virtual_cell::VirtualOptions;
 use plyfollow_world::config::{Resolved, SimConfig};
 use plyfollow_world::dataset::{self, RunOptions};
 use plyfollow_world::figure;
@@ -98,6 +99,14 @@ struct DemoArgs {
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
+    /// Run in virtual time, deterministic and faster than real time: the nodes' state machines
+    /// on one virtual clock, joined by a seeded transport instead of Zenoh and Modbus TCP
+    /// (truth stand-in only).
+    #[arg(long)]
+    virtual_time: bool,
+    /// The seed of the virtual transport and the stand-in's noise (with --virtual-time).
+    #[arg(long, default_value_t = 1, requires = "virtual_time")]
+    seed: u64,
     #[command(flatten)]
     zenoh: ZenohArgs,
 }
@@ -239,6 +248,8 @@ fn run_demo(args: DemoArgs) -> Result<()> {
         truth_noise_deg,
         out,
         quiet,
+        virtual_time,
+        seed,
         zenoh,
     } = args;
     for (flag, v) in [
@@ -259,6 +270,18 @@ fn run_demo(args: DemoArgs) -> Result<()> {
             seed: 1,
         }),
     };
+    if virtual_time {
+        let EstimatorChoice::Truth(truth) = estimator else {
+            bail!("--virtual-time runs the truth stand-in only: add --estimator truth");
+        };
+        let opts = VirtualOptions {
+            scenario: Some(scenario),
+            truth,
+            ..VirtualOptions::new(config, seed)
+        };
+        demo::run_virtual_demo(opts, &out)?;
+        return Ok(());
+    }
     let opts = CellOptions {
         scenario: Some(scenario),
         estimator,

@@ -61,6 +61,69 @@ pub enum TruthError {
     Options(String),
 }
 
+/// The stand-in's logic, without I/O: the truth at exposure in, a noisy estimate out (the shell
+/// publishes it `delay` later). Same seed, same estimates.
+pub struct TruthModel {
+    options: TruthOptions,
+    rng: ChaCha8Rng,
+    lin: Normal<f64>,
+    ang: Normal<f64>,
+    seq: u64,
+}
+
+impl TruthModel {
+    /// A model with `options` (the noise must be finite and zero or more).
+    pub fn new(options: TruthOptions) -> Result<TruthModel, TruthError> {
+        if !(options.noise_m.is_finite() && options.noise_m >= 0.0 && options.noise_rad.is_finite() && options.noise_rad >= 0.0) {
+            return Err(TruthError::Options(format!(
+                "noise {} m / {} rad must be finite and zero or more",
+                options.noise_m, options.noise_rad
+            )));
+        }
+        let normal = |sigma: f64| Normal::new(0.0, sigma.max(f64::MIN_POSITIVE)).map_err(|e| TruthError::Options(e.to_string()));
+        Ok(TruthModel {
+            lin: normal(options.noise_m)?,
+            ang: normal(options.noise_rad)?,
+            rng: ChaCha8Rng::seed_from_u64(options.seed),
+            seq: 0,
+            options,
+        })
+    }
+
+    /// The options.
+    pub fn options(&self) -> &TruthOptions {
+        &self.options
+    }
+
+    /// The estimate of the frame whose truth is `truth`.
+    pub fn estimate(&mut self, truth: &SimTruth) -> Estimate {
+        let o = self.options;
+        let d = truth.deformation;
+        let rng = &mut self.rng;
+        let mut noisy = |v: f64, n: &Normal<f64>, sigma: f64| if sigma > 0.0 { v + n.sample(rng) } else { v };
+        let value = Deformation::new(
+            noisy(d.x, &self.lin, o.noise_m),
+            noisy(d.y, &self.lin, o.noise_m),
+            noisy(d.z, &self.lin, o.noise_m),
+            noisy(d.ry, &self.ang, o.noise_rad),
+            noisy(d.rz, &self.ang, o.noise_rad),
+        );
+        let est = Estimate {
+            seq: self.seq,
+            frame_seq: truth.frame_seq,
+            captured_stamp_us: truth.stamp_us,
+            value,
+            spread: PerAxis::split(o.noise_m, o.noise_rad),
+            members: Vec::new(),
+            preprocess_us: 0,
+            inference_us: o.delay.as_micros() as u64,
+            valid_fraction: 1.0,
+        };
+        self.seq += 1;
+        est
+    }
+}
+
 /// The running stand-in.
 pub struct TruthEstimator {
     task: tokio::task::JoinHandle<()>,
@@ -70,12 +133,7 @@ pub struct TruthEstimator {
 impl TruthEstimator {
     /// Starts it on `session` (its own participant) for the cell `keys`.
     pub async fn start(session: &zenoh::Session, keys: &Keys, options: TruthOptions) -> Result<TruthEstimator, TruthError> {
-        if !(options.noise_m.is_finite() && options.noise_m >= 0.0 && options.noise_rad.is_finite() && options.noise_rad >= 0.0) {
-            return Err(TruthError::Options(format!(
-                "noise {} m / {} rad must be finite and zero or more",
-                options.noise_m, options.noise_rad
-            )));
-        }
+        let mut model = TruthModel::new(options)?;
         let declare = |what: &'static str| move |source: zenoh::Error| TruthError::Declare { what, source };
         let sub = session.declare_subscriber(keys.sim_truth()).await.map_err(declare("sim/truth"))?;
         let est_pub = session
@@ -96,12 +154,8 @@ impl TruthEstimator {
             .map_err(declare("liveliness"))?;
         let published = Arc::new(AtomicU64::new(0));
         let count = published.clone();
-        let lin = Normal::new(0.0, options.noise_m.max(f64::MIN_POSITIVE)).map_err(|e| TruthError::Options(e.to_string()))?;
-        let ang = Normal::new(0.0, options.noise_rad.max(f64::MIN_POSITIVE)).map_err(|e| TruthError::Options(e.to_string()))?;
         let task = tokio::spawn(async move {
             let _token = token;
-            let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
-            let mut seq = 0u64;
             let mut counters = PerceptionCounters::default();
             let mut latencies: Vec<f64> = Vec::new();
             let mut status_at = tokio::time::Instant::now() + Duration::from_secs(1);
@@ -139,27 +193,7 @@ impl TruthEstimator {
                     }
                 };
                 tokio::time::sleep(options.delay).await;
-                let d = truth.deformation;
-                let mut noisy = |v: f64, n: &Normal<f64>, sigma: f64| if sigma > 0.0 { v + n.sample(&mut rng) } else { v };
-                let value = Deformation::new(
-                    noisy(d.x, &lin, options.noise_m),
-                    noisy(d.y, &lin, options.noise_m),
-                    noisy(d.z, &lin, options.noise_m),
-                    noisy(d.ry, &ang, options.noise_rad),
-                    noisy(d.rz, &ang, options.noise_rad),
-                );
-                let est = Estimate {
-                    seq,
-                    frame_seq: truth.frame_seq,
-                    captured_stamp_us: truth.stamp_us,
-                    value,
-                    spread: PerAxis::split(options.noise_m, options.noise_rad),
-                    members: Vec::new(),
-                    preprocess_us: 0,
-                    inference_us: options.delay.as_micros() as u64,
-                    valid_fraction: 1.0,
-                };
-                seq += 1;
+                let est = model.estimate(&truth);
                 match serde_json::to_vec(&est) {
                     Ok(j) => {
                         if est_pub.put(j).await.is_ok() {

@@ -188,6 +188,18 @@ pub fn err_of(d: plyfollow_core::Deformation, reference: plyfollow_core::Deforma
     d.minus(&reference).to_array()
 }
 
+/// The deformation's error from rest in words: `ply − rest x … y … z … mm, ry …° rz …°`.
+pub fn rest_error_words(e: [f64; 5]) -> String {
+    format!(
+        "ply − rest x {:+.1} y {:+.1} z {:+.1} mm, ry {:+.2}° rz {:+.2}°",
+        e[0] * 1e3,
+        e[1] * 1e3,
+        e[2] * 1e3,
+        e[3].to_degrees(),
+        e[4].to_degrees()
+    )
+}
+
 /// Whether `d` is within 2 cm / 3° of `reference` (the demo's tracking bound).
 pub fn within_rest(d: plyfollow_core::Deformation, reference: plyfollow_core::Deformation) -> bool {
     let e = err_of(d, reference);

@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use plyfollow_io::ZenohArgs;
 use plyfollow_sim::cell::{CellOptions, EstimatorChoice, SilCell, free_port, shipped_config};
-use plyfollow_tests::{DemoCheck, FOLLOW_DEMO_CHECKS, err_of, retry_if_the_machine_froze, within_rest};
+use plyfollow_tests::{DemoCheck, FOLLOW_DEMO_CHECKS, err_of, rest_error_words, retry_if_the_machine_froze, within_rest};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn with_the_shipped_model_the_robot_follows_each_motion_and_the_ply_returns_to_rest() {
@@ -36,14 +36,7 @@ async fn with_the_shipped_model_the_robot_follows_each_motion_and_the_ply_return
             let r = cell.record();
             let d = r.mean_truth(0.5).unwrap();
             let e = err_of(d, reference);
-            eprintln!(
-                "after the {what}: ply − rest x {:+.1} y {:+.1} z {:+.1} mm, ry {:+.2}° rz {:+.2}°",
-                e[0] * 1e3,
-                e[1] * 1e3,
-                e[2] * 1e3,
-                e[3].to_degrees(),
-                e[4].to_degrees()
-            );
+            eprintln!("after the {what}: {}", rest_error_words(e));
             assert!(
                 within_rest(d, reference),
                 "after the {what}: the true deformation {d:?} is not within 2 cm / 3° of the reference {reference:?} (errors {e:?}); {}",

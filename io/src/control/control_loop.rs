@@ -45,6 +45,9 @@ pub struct ControlLoop {
     session: SessionId,
     seq: u64,
     wall_offset_us: i64,
+    /// Whether the wall offset follows the wall clock (steps of it) at each window: on the
+    /// real clock; never in virtual time.
+    track_wall: bool,
     notify: Option<Thread>,
     window: Window,
     totals: Totals,
@@ -57,6 +60,20 @@ pub struct ControlLoop {
 impl ControlLoop {
     /// A loop for `params` (checked by the core) and `options`, and the edge's ports to it.
     pub fn new(params: Params, options: &ControlOptions) -> Result<(ControlLoop, LoopPorts), ControlError> {
+        let (mut lp, ports) = Self::new_at(params, options, options.clock.now(), wall_offset(&options.clock))?;
+        lp.track_wall = true;
+        Ok((lp, ports))
+    }
+
+    /// As [`ControlLoop::new`], started at `now` with command stamps `now + wall_offset_us`
+    /// (UNIX µs): a loop in virtual time, driven by [`ControlLoop::run_once`] and never reading
+    /// a clock.
+    pub fn new_at(
+        params: Params,
+        options: &ControlOptions,
+        now: Instant,
+        wall_offset_us: i64,
+    ) -> Result<(ControlLoop, LoopPorts), ControlError> {
         let core = Controller::new(params)?;
         let o = options;
         if o.status_period.is_zero() || o.command_valid_for.is_zero() {
@@ -101,9 +118,10 @@ impl ControlLoop {
             angular_acceleration: params.limits.angular_acceleration,
             session: o.session,
             seq: 0,
-            wall_offset_us: wall_offset(&o.clock),
+            wall_offset_us,
+            track_wall: false,
             notify: None,
-            window: Window::new(o.clock.now()),
+            window: Window::new(now),
             totals: Totals::new(),
             last: None,
             overruns: 0,
@@ -287,9 +305,11 @@ impl ControlLoop {
         };
         self.shared.windows.force_push(w);
         self.window.reset(end);
-        let offset = wall_offset(&self.clock);
-        if offset.abs_diff(self.wall_offset_us) > 1_000 {
-            self.wall_offset_us = offset;
+        if self.track_wall {
+            let offset = wall_offset(&self.clock);
+            if offset.abs_diff(self.wall_offset_us) > 1_000 {
+                self.wall_offset_us = offset;
+            }
         }
     }
 }

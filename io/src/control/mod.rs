@@ -67,7 +67,7 @@ use crate::msg::control::{ControlCounters, ControlStatus, LoopStats, SessionId};
 pub use control_loop::ControlLoop;
 pub use inputs::{estimate_input, robot_state_input};
 pub use node::ControlNode;
-pub use ports::LoopPorts;
+pub use ports::{LoopPorts, Receipt};
 
 /// Latenesses kept per status window for its p99 (the last ones, when a window holds more ticks).
 pub const WINDOW_SAMPLES: usize = 1024;

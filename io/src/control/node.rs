@@ -11,8 +11,7 @@ use tracing::{debug, info, warn};
 use zenoh::Wait;
 use zenoh::bytes::Encoding;
 
-use super::ports::{NO_TRANSIT, bump};
-use super::{ControlError, ControlLoop, ControlOptions, ControlReport, LoopPorts, LoopWindow, estimate_input, robot_state_input};
+use super::{ControlError, ControlLoop, ControlOptions, ControlReport, LoopPorts, Receipt};
 use crate::clock::wall_us;
 use crate::keys::Keys;
 use crate::msg::control::{ControlCounters, ControlStatus, LoopStats, OperatorCommand, SessionId};
@@ -133,7 +132,7 @@ impl ControlNode {
     /// liveliness token) but publishes no commands, as if its publisher had hung. The bridge
     /// must then stop the robot when the last command's validity runs out.
     pub fn mute_commands(&self, muted: bool) {
-        self.ports.shared.muted.store(muted, Ordering::Relaxed);
+        self.ports.set_muted(muted);
     }
 
     fn halt(&mut self) {
@@ -185,7 +184,7 @@ async fn subscribe_json<T: serde::de::DeserializeOwned>(
         .callback(move |sample| match serde_json::from_slice::<T>(&sample.payload().to_bytes()) {
             Ok(m) => on_message(&p, m),
             Err(e) => {
-                bump(&p.shared.counters.malformed);
+                p.receive_malformed();
                 lock(&bad).warn(&e);
             }
         })
@@ -203,12 +202,8 @@ async fn subscribe_estimates(
     let clock = options.clock;
     let full = Mutex::new(Limited::new("estimate queue full, oldest dropped"));
     let on_estimate = move |p: &LoopPorts, m: EstimateMsg| {
-        let (now, wall) = (clock.now(), wall_us());
-        p.shared
-            .transit_us
-            .store(wall as i64 - m.captured_stamp_us as i64, Ordering::Relaxed);
-        if !p.push_estimate(now, estimate_input(&m, wall, now)) {
-            let lost = p.shared.counters.input_overflow.load(Ordering::Relaxed);
+        if p.receive_estimate(&m, wall_us(), clock.now()) == Receipt::Overflowed {
+            let lost = p.counters().input_overflow;
             lock(&full).warn(&format_args!("{lost} inputs lost so far"));
         }
     };
@@ -233,20 +228,13 @@ async fn subscribe_robot_states(
     let clock = options.clock;
     let full = Mutex::new(Limited::new("robot state queue full, oldest dropped"));
     let down = Mutex::new(Limited::new("robot link down, state not used"));
-    let on_state = move |p: &LoopPorts, m: RobotStateMsg| {
-        let (now, wall) = (clock.now(), wall_us());
-        match robot_state_input(&m, wall, now) {
-            Some(s) => {
-                if !p.push_robot_state(now, s) {
-                    let lost = p.shared.counters.input_overflow.load(Ordering::Relaxed);
-                    lock(&full).warn(&format_args!("{lost} inputs lost so far"));
-                }
-            }
-            None => {
-                bump(&p.shared.counters.robot_states_link_down);
-                lock(&down).warn(&m.last_error.as_deref().unwrap_or("no reason given"));
-            }
+    let on_state = move |p: &LoopPorts, m: RobotStateMsg| match p.receive_robot_state(&m, wall_us(), clock.now()) {
+        Receipt::Queued => {}
+        Receipt::Overflowed => {
+            let lost = p.counters().input_overflow;
+            lock(&full).warn(&format_args!("{lost} inputs lost so far"));
         }
+        Receipt::LinkDown => lock(&down).warn(&m.last_error.as_deref().unwrap_or("no reason given")),
     };
     let what = "the robot/state subscriber";
     subscribe_json(session, (keys.robot_state(), what, "malformed robot state"), ports, on_state).await
@@ -344,7 +332,7 @@ impl Publisher {
 
     fn flush(&mut self) {
         while let Some(cmd) = self.ports.pop_command() {
-            if self.ports.shared.muted.load(Ordering::Relaxed) {
+            if self.ports.is_muted() {
                 continue;
             }
             match serde_json::to_vec(&cmd) {
@@ -361,7 +349,7 @@ impl Publisher {
         }
         while let Some(w) = self.ports.pop_window() {
             self.last_window = std::time::Instant::now();
-            let status = self.status(&w);
+            let status = self.ports.status(&w, wall_us());
             match serde_json::to_vec(&status) {
                 Ok(json) => {
                     if let Err(e) = self.status.put(json).wait() {
@@ -371,32 +359,6 @@ impl Publisher {
                 Err(e) => self.put_failed.warn(&e),
             }
             *lock(&self.ports.shared.last_status) = Some(status);
-        }
-    }
-
-    fn status(&self, w: &LoopWindow) -> ControlStatus {
-        let out = &w.last.output;
-        let rate = |n: u64| if w.seconds > 0.0 { n as f64 / w.seconds } else { 0.0 };
-        let transit = self.ports.shared.transit_us.load(Ordering::Relaxed);
-        ControlStatus {
-            stamp_us: wall_us(),
-            mode: out.mode,
-            status_code: out.status.code(),
-            status: out.status.to_string(),
-            limits: out.limits,
-            fault: w.last.fault.map(|f| f.to_string()),
-            reference: w.last.reference,
-            deformation: out.deformation,
-            estimate_age_ms: out
-                .estimate_age
-                .filter(|a| *a != plyfollow_core::Duration::MAX)
-                .map(|a| a.micros as f64 / 1e3),
-            command: out.command.to_array(),
-            period: w.stats,
-            estimate_rate_hz: rate(w.estimates),
-            robot_state_rate_hz: rate(w.robot_states),
-            estimate_transit_ms: (transit != NO_TRANSIT).then(|| transit as f64 / 1e3),
-            counters: self.ports.counters(),
         }
     }
 

@@ -7,8 +7,22 @@ use std::sync::{Arc, Mutex};
 use crossbeam_queue::ArrayQueue;
 use plyfollow_core::{Event, Instant, Operator};
 
-use super::LoopWindow;
+use super::{LoopWindow, estimate_input, robot_state_input};
 use crate::msg::control::{ControlCounters, ControlStatus, TwistCommand};
+use crate::msg::estimate::Estimate as EstimateMsg;
+use crate::msg::robot::RobotState as RobotStateMsg;
+
+/// What became of a received input.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Receipt {
+    /// Queued for the next tick.
+    Queued,
+    /// Queued; the queue was full and its oldest input was dropped (counted in
+    /// `input_overflow`).
+    Overflowed,
+    /// A robot state whose link is down: counted (`robot_states_link_down`), not handed over.
+    LinkDown,
+}
 
 #[derive(Debug, Clone, Copy)]
 pub(super) struct Arrived<T> {
@@ -138,5 +152,72 @@ impl LoopPorts {
     /// The counters so far.
     pub fn counters(&self) -> ControlCounters {
         self.shared.counters.snapshot()
+    }
+
+    /// A `perception/estimate` received at `now` (`now_wall_us` on the wall clock): its transit
+    /// from capture is noted for the status, and it is queued.
+    pub fn receive_estimate(&self, m: &EstimateMsg, now_wall_us: u64, now: Instant) -> Receipt {
+        self.shared
+            .transit_us
+            .store(now_wall_us as i64 - m.captured_stamp_us as i64, Ordering::Relaxed);
+        if self.push_estimate(now, estimate_input(m, now_wall_us, now)) {
+            Receipt::Queued
+        } else {
+            Receipt::Overflowed
+        }
+    }
+
+    /// A `robot/state` received at `now`: queued, or counted when its link is down.
+    pub fn receive_robot_state(&self, m: &RobotStateMsg, now_wall_us: u64, now: Instant) -> Receipt {
+        match robot_state_input(m, now_wall_us, now) {
+            Some(s) if self.push_robot_state(now, s) => Receipt::Queued,
+            Some(_) => Receipt::Overflowed,
+            None => {
+                bump(&self.shared.counters.robot_states_link_down);
+                Receipt::LinkDown
+            }
+        }
+    }
+
+    /// A sample on an input key that did not decode (counted in `malformed`).
+    pub fn receive_malformed(&self) {
+        bump(&self.shared.counters.malformed);
+    }
+
+    /// The `control/status` of a closed window, stamped `stamp_us` (wall clock).
+    pub fn status(&self, w: &LoopWindow, stamp_us: u64) -> ControlStatus {
+        let out = &w.last.output;
+        let rate = |n: u64| if w.seconds > 0.0 { n as f64 / w.seconds } else { 0.0 };
+        let transit = self.shared.transit_us.load(Ordering::Relaxed);
+        ControlStatus {
+            stamp_us,
+            mode: out.mode,
+            status_code: out.status.code(),
+            status: out.status.to_string(),
+            limits: out.limits,
+            fault: w.last.fault.map(|f| f.to_string()),
+            reference: w.last.reference,
+            deformation: out.deformation,
+            estimate_age_ms: out
+                .estimate_age
+                .filter(|a| *a != plyfollow_core::Duration::MAX)
+                .map(|a| a.micros as f64 / 1e3),
+            command: out.command.to_array(),
+            period: w.stats,
+            estimate_rate_hz: rate(w.estimates),
+            robot_state_rate_hz: rate(w.robot_states),
+            estimate_transit_ms: (transit != NO_TRANSIT).then(|| transit as f64 / 1e3),
+            counters: self.counters(),
+        }
+    }
+
+    /// Drops commands instead of publishing them (fault injection), or stops dropping them.
+    pub fn set_muted(&self, muted: bool) {
+        self.shared.muted.store(muted, Ordering::Relaxed);
+    }
+
+    /// Whether commands are muted (dropped instead of published: fault injection).
+    pub fn is_muted(&self) -> bool {
+        self.shared.muted.load(Ordering::Relaxed)
     }
 }

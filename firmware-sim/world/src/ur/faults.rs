@@ -289,7 +289,10 @@ impl LinkFaults {
         self.refused.load(Ordering::SeqCst)
     }
 
-    pub(crate) fn generation(&self) -> u64 {
+    /// How many times [`LinkFaults::drop_connections`] was called: a connection opened at one
+    /// generation is dropped once it changes.
+    #[must_use]
+    pub fn generation(&self) -> u64 {
         self.generation.load(Ordering::SeqCst)
     }
 
@@ -303,7 +306,8 @@ impl LinkFaults {
         }
     }
 
-    pub(crate) fn note_refused(&self) {
+    /// Counts a refused connection (a transport that carries the link refused one).
+    pub fn note_refused(&self) {
         self.refused.fetch_add(1, Ordering::SeqCst);
     }
 

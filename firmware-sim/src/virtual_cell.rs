@@ -1,0 +1,733 @@
+//! [`VirtualCell`]: the closed loop in virtual time, deterministic. The simulated world and its
+//! emulated controller, the UR bridge's link, the control loop and the truth stand-in are the
+//! same state machines the real processes run, here driven by one virtual clock and joined by a
+//! seeded transport instead of Zenoh and Modbus TCP (as quinn's `Pair` joins two endpoints).
+//! Same seed, same run: every message, bit for bit.
+//!
+//! What is exercised: the bridge's poll schedule, command blocks, guard, expiry, reconnects and
+//! sequence numbers against the emulated controller's registers (through the same register
+//! map as the Modbus server); the control loop's queues, stamps and status; the messages'
+//! JSON both ways; loss, duplication, latency and jitter (so reordering) of every Zenoh hop;
+//! the link faults of the world's fault schedule (latency, dropped and refused connections).
+//! What is not: the real schedulers, sockets and Zenoh's own behaviour, which the wall-clock
+//! [`SilCell`](crate::cell::SilCell) tests keep covering.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use plyfollow_core::Instant;
+use plyfollow_io::config::{Config, Loaded};
+use plyfollow_io::control::Receipt;
+use plyfollow_io::msg::control::SessionId;
+use plyfollow_io::ur::link::{Answer, Event, Link, Request};
+use plyfollow_io::ur::regs;
+use plyfollow_io::ur::request::{RequestError, RequestFailure};
+use plyfollow_io::{ControlLoop, Estimate, LoopPorts, OperatorCommand, RobotState, SimTruth, TwistCommand};
+use plyfollow_world::config::{Resolved, SimConfig};
+use plyfollow_world::ur::{LinkFaults, UrSim};
+use plyfollow_world::world::SimWorld;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use thiserror::Error;
+
+use crate::cell::{CellError, CellSpec, Prepared, Record, Topic};
+use crate::truth_estimator::{TruthError, TruthModel, TruthOptions};
+
+/// UNIX µs of virtual time 0: a fixed date, so stamps are the same in every run.
+pub const EPOCH_US: u64 = 1_800_000_000_000_000;
+
+/// The nodes' monotonic instants start here (as [`plyfollow_io::Clock`]'s do), at virtual 0.
+const INSTANT_ORIGIN_US: u64 = 1_000_000;
+
+/// One Zenoh hop: every sample on it is delayed by `latency` plus a uniform jitter in
+/// `[0, jitter]` (samples overtake each other when the jitter exceeds their spacing), lost with
+/// probability `loss` and delivered twice with probability `duplicate`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NetOptions {
+    /// The fixed part of the delay.
+    pub latency: Duration,
+    /// The random part of the delay, at most.
+    pub jitter: Duration,
+    /// Probability that a sample is lost, 0–1.
+    pub loss: f64,
+    /// Probability that a sample is delivered twice, 0–1.
+    pub duplicate: f64,
+}
+
+impl Default for NetOptions {
+    /// A loopback-like hop: 200 µs ± 300 µs, nothing lost or duplicated.
+    fn default() -> Self {
+        NetOptions {
+            latency: Duration::from_micros(200),
+            jitter: Duration::from_micros(300),
+            loss: 0.0,
+            duplicate: 0.0,
+        }
+    }
+}
+
+/// The Modbus TCP link between the bridge and the controller: each request takes `round_trip`
+/// plus a uniform jitter in `[0, jitter]` (plus the world's latency fault); the controller acts
+/// on it half way.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ModbusOptions {
+    /// The fixed round trip.
+    pub round_trip: Duration,
+    /// The random part, at most.
+    pub jitter: Duration,
+}
+
+impl Default for ModbusOptions {
+    /// A cell's Ethernet: 400 µs ± 400 µs.
+    fn default() -> Self {
+        ModbusOptions {
+            round_trip: Duration::from_micros(400),
+            jitter: Duration::from_micros(400),
+        }
+    }
+}
+
+/// How to build a virtual cell.
+#[derive(Debug, Clone)]
+pub struct VirtualOptions {
+    /// The SIL configuration (`config/sim.toml`).
+    pub config: PathBuf,
+    /// The person's scenario (default: the file's `sim.scenario`).
+    pub scenario: Option<String>,
+    /// The seed of the transport and of the stand-in's noise (the world keeps `sim.seed`).
+    pub seed: u64,
+    /// The truth stand-in (its own seed is replaced by `seed`).
+    pub truth: TruthOptions,
+    /// Every Zenoh hop.
+    pub net: NetOptions,
+    /// The Modbus link.
+    pub modbus: ModbusOptions,
+    /// Edits of the configuration after loading (tests).
+    pub edit: Option<fn(&mut Config, &mut SimConfig)>,
+}
+
+impl VirtualOptions {
+    /// A cell from `config` with `seed`, the truth stand-in and the default transport.
+    pub fn new(config: impl Into<PathBuf>, seed: u64) -> VirtualOptions {
+        VirtualOptions {
+            config: config.into(),
+            scenario: None,
+            seed,
+            truth: TruthOptions::default(),
+            net: NetOptions::default(),
+            modbus: ModbusOptions::default(),
+            edit: None,
+        }
+    }
+}
+
+/// Why a virtual cell failed.
+#[derive(Debug, Error)]
+pub enum VirtualError {
+    /// The configuration or scenario.
+    #[error(transparent)]
+    Cell(#[from] CellError),
+    /// The control loop refused its parameters.
+    #[error("the control loop")]
+    Control(#[from] plyfollow_io::ControlError),
+    /// The bridge's options were refused (the option and why).
+    #[error("the UR bridge's option {0}: {1}")]
+    Bridge(&'static str, String),
+    /// The truth stand-in refused its options.
+    #[error(transparent)]
+    Truth(#[from] TruthError),
+    /// The simulated world failed.
+    #[error("the simulated world")]
+    World(#[from] plyfollow_world::world::SimError),
+    /// The transport options are unusable.
+    #[error("transport: {0}")]
+    Transport(String),
+    /// A message could not be encoded (a bug).
+    #[error("encoding a message")]
+    Encode(#[from] serde_json::Error),
+}
+
+/// Who receives a sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Node {
+    Control,
+    Bridge,
+    Perception,
+}
+
+/// What arrives: a sample on a topic, the operator's command, or a control claim.
+#[derive(Debug, Clone)]
+enum Payload {
+    Sample(Topic, Vec<u8>),
+    Operator(OperatorCommand),
+    Claim(SessionId, bool),
+    /// The stand-in's estimate, due for publication after its delay.
+    Publish(Topic, Vec<u8>),
+}
+
+#[derive(Debug, Clone)]
+struct Delivery {
+    to: Node,
+    payload: Payload,
+}
+
+/// The Modbus request in flight.
+#[derive(Debug)]
+struct InFlight {
+    request: Request,
+    /// When the controller acts on it (`None` once it has).
+    server_at: Option<u64>,
+    answer_at: u64,
+    /// The controller's answer (registers read, or the exception).
+    result: Option<Result<Vec<u16>, String>>,
+    /// The request ran past the bridge's request timeout: it fails then. One that times out
+    /// before the controller acts on it is never acted on (over TCP a late write may still
+    /// land after the bridge gave up: not modelled).
+    timed_out: bool,
+}
+
+/// The closed loop in virtual time.
+pub struct VirtualCell {
+    /// The plyfollow side of the configuration.
+    pub config: Loaded,
+    /// The simulator's side.
+    pub sim: Resolved,
+    /// The scenario's length, seconds.
+    pub scenario_s: f64,
+    seed: u64,
+    options: VirtualOptions,
+    world: SimWorld,
+    ur: Arc<Mutex<UrSim>>,
+    link_faults: Arc<LinkFaults>,
+    control: ControlLoop,
+    ports: LoopPorts,
+    link: Link,
+    truth: TruthModel,
+    rng: ChaCha8Rng,
+    now_us: u64,
+    next_tick_us: u64,
+    period_us: u64,
+    queue: BTreeMap<(u64, u64), Delivery>,
+    sent: u64,
+    flight: Option<InFlight>,
+    /// The generation of [`LinkFaults`] the connection was opened at (`None`: not connected).
+    connection: Option<u64>,
+    request_timeout_us: u64,
+    record: Record,
+    /// Commands the control loop produced (published or not).
+    commands_produced: u64,
+    /// The controller's TCP twist after every cycle: (virtual s, twist in base).
+    trace: Vec<(f64, [f64; 6])>,
+    /// The bridge was killed: it sends and receives nothing any more.
+    bridge_dead: bool,
+}
+
+fn instant(t_us: u64) -> Instant {
+    Instant::from_micros(INSTANT_ORIGIN_US + t_us)
+}
+
+fn check_net(what: &str, n: &NetOptions) -> Result<(), VirtualError> {
+    let p = |v: f64| v.is_finite() && (0.0..=1.0).contains(&v);
+    if !p(n.loss) || !p(n.duplicate) {
+        return Err(VirtualError::Transport(format!(
+            "{what}: loss {} and duplicate {} must be probabilities (0 to 1)",
+            n.loss, n.duplicate
+        )));
+    }
+    Ok(())
+}
+
+impl VirtualCell {
+    /// Builds the cell at virtual time 0: the world settled, the nodes started, nothing sent.
+    pub fn new(options: VirtualOptions) -> Result<VirtualCell, VirtualError> {
+        check_net("net", &options.net)?;
+        let spec = CellSpec {
+            config: &options.config,
+            scenario: options.scenario.as_deref(),
+            cell: None,
+            render: false,
+            edit: options.edit,
+        };
+        let Prepared {
+            loaded,
+            sim,
+            script,
+            scenario_s,
+        } = spec.prepare(|_, _| {})?;
+        let world = SimWorld::new(sim.clone(), script, EPOCH_US)?;
+        let (ur, link_faults) = (world.ur(), world.link());
+        let session = SessionId(0x5e55_1011 ^ u128::from(options.seed));
+        let mut control_options = loaded.control_options();
+        control_options.session = session;
+        let wall_offset = EPOCH_US as i64 - INSTANT_ORIGIN_US as i64;
+        let (control, ports) = ControlLoop::new_at(loaded.config.core, &control_options, instant(0), wall_offset)?;
+        let bridge_options = loaded.bridge_options();
+        let request_timeout_us = bridge_options.request_timeout.as_micros() as u64;
+        let link = Link::new(bridge_options, instant(0)).map_err(|(what, why)| VirtualError::Bridge(what, why))?;
+        let truth = TruthModel::new(TruthOptions {
+            seed: options.seed,
+            ..options.truth
+        })?;
+        let period_us = loaded.config.core.control_period_us.micros;
+        let record = Record {
+            t0_us: EPOCH_US,
+            ..Record::default()
+        };
+        let mut cell = VirtualCell {
+            config: loaded,
+            sim,
+            scenario_s,
+            seed: options.seed,
+            rng: ChaCha8Rng::seed_from_u64(options.seed),
+            world,
+            ur,
+            link_faults,
+            control,
+            ports,
+            link,
+            truth,
+            now_us: 0,
+            next_tick_us: period_us,
+            period_us,
+            queue: BTreeMap::new(),
+            sent: 0,
+            flight: None,
+            connection: None,
+            request_timeout_us,
+            record,
+            commands_produced: 0,
+            trace: Vec::new(),
+            bridge_dead: false,
+            options,
+        };
+        // The control node's liveliness claim reaches the bridge like any sample.
+        cell.send(Node::Bridge, Payload::Claim(session, true));
+        Ok(cell)
+    }
+
+    /// The seed.
+    pub fn seed(&self) -> u64 {
+        self.seed
+    }
+
+    /// The command that replays this run (for failure messages).
+    pub fn replay_hint(&self, test: &str) -> String {
+        format!("PLYFOLLOW_SEED={} cargo test --workspace --test integration {test}", self.seed)
+    }
+
+    /// Virtual time, seconds since the start.
+    pub fn now_s(&self) -> f64 {
+        self.now_us as f64 * 1e-6
+    }
+
+    /// The recording so far.
+    pub fn record(&self) -> &Record {
+        &self.record
+    }
+
+    /// The world (its ply, its fault log, its controller).
+    pub fn world(&self) -> &SimWorld {
+        &self.world
+    }
+
+    /// The world, to inject faults.
+    pub fn world_mut(&mut self) -> &mut SimWorld {
+        &mut self.world
+    }
+
+    /// The bridge's link (its counters and guard).
+    pub fn link(&self) -> &Link {
+        &self.link
+    }
+
+    /// The control loop's counters.
+    pub fn control_counters(&self) -> plyfollow_io::ControlCounters {
+        self.ports.counters()
+    }
+
+    /// Commands the control loop produced so far.
+    pub fn commands_produced(&self) -> u64 {
+        self.commands_produced
+    }
+
+    /// The controller's TCP twist (base frame, m/s and rad/s) after every cycle of the world,
+    /// with its virtual time (s).
+    pub fn robot_trace(&self) -> &[(f64, [f64; 6])] {
+        &self.trace
+    }
+
+    /// The follower status, register 141, read straight from the emulated controller.
+    pub fn follower_status(&self) -> u16 {
+        let ur = self.ur.lock().unwrap_or_else(|p| p.into_inner());
+        ur.read_registers(regs::FOLLOWER_STATUS, 1)
+            .ok()
+            .and_then(|w| w.first().copied())
+            .unwrap_or(u16::MAX)
+    }
+
+    /// Unlocks a protective stop (as `sim/unlock`); whether there was one.
+    pub fn unlock(&mut self) -> bool {
+        self.ur.lock().unwrap_or_else(|p| p.into_inner()).unlock_protective_stop()
+    }
+
+    /// Injects a fault into the world now, for `duration_s` (as `sim/fault`).
+    pub fn inject(&mut self, fault: plyfollow_world::ur::Fault, duration_s: Option<f64>) -> Result<(), VirtualError> {
+        Ok(self.world.inject(fault, duration_s)?)
+    }
+
+    /// Kills the bridge: no request, answer or sample reaches it any more (its connection
+    /// stays open, as a killed process's may until the controller notices).
+    pub fn kill_bridge(&mut self) {
+        self.bridge_dead = true;
+        self.flight = None;
+    }
+
+    /// Runs in 10 ms steps until `pred` holds on the record, for at most `within_s`; the
+    /// virtual time it held at, or `None`.
+    pub fn wait_for(&mut self, within_s: f64, pred: impl Fn(&Record) -> bool) -> Result<Option<f64>, VirtualError> {
+        let give_up = self.now_s() + within_s;
+        while self.now_s() < give_up {
+            self.run_for(0.01)?;
+            if pred(&self.record) {
+                return Ok(Some(self.now_s()));
+            }
+        }
+        Ok(None)
+    }
+
+    /// Sends an operator command (over the transport, like `control/operator`).
+    pub fn operator(&mut self, cmd: OperatorCommand) {
+        self.send(Node::Control, Payload::Operator(cmd));
+    }
+
+    /// Sends `enable` every 0.2 s until the core leaves Disabled (by `control/status`), for at
+    /// most `within_s`; whether it did.
+    pub fn enable(&mut self, within_s: f64) -> Result<bool, VirtualError> {
+        let give_up = self.now_s() + within_s;
+        while self.now_s() < give_up {
+            self.operator(OperatorCommand::Enable);
+            self.run_for(0.2)?;
+            if self.record.last_status().is_some_and(|s| s.mode != plyfollow_core::Mode::Disabled) {
+                return Ok(true);
+            }
+        }
+        Ok(false)
+    }
+
+    /// Drops the control loop's commands instead of publishing them (the control node gone
+    /// silent), or publishes them again.
+    pub fn mute_control(&mut self, muted: bool) {
+        self.ports.set_muted(muted);
+    }
+
+    fn wall_us(&self) -> u64 {
+        EPOCH_US + self.now_us
+    }
+
+    fn delay_us(&mut self, net: NetOptions) -> u64 {
+        let jitter = net.jitter.as_micros() as u64;
+        let j = if jitter > 0 { self.rng.random_range(0..=jitter) } else { 0 };
+        net.latency.as_micros() as u64 + j
+    }
+
+    fn enqueue(&mut self, at: u64, d: Delivery) {
+        self.sent += 1;
+        self.queue.insert((at, self.sent), d);
+    }
+
+    /// One sample over a Zenoh hop to `to`.
+    fn send(&mut self, to: Node, payload: Payload) {
+        let net = self.options.net;
+        if net.loss > 0.0 && self.rng.random_bool(net.loss) {
+            return;
+        }
+        let copies = if net.duplicate > 0.0 && self.rng.random_bool(net.duplicate) {
+            2
+        } else {
+            1
+        };
+        for _ in 0..copies {
+            let at = self.now_us + self.delay_us(net);
+            self.enqueue(
+                at,
+                Delivery {
+                    to,
+                    payload: payload.clone(),
+                },
+            );
+        }
+    }
+
+    /// A sample published on `topic`: the recorder sees it as it leaves, its subscriber after
+    /// the hop.
+    fn publish(&mut self, topic: Topic, bytes: Vec<u8>) {
+        let now = self.wall_us();
+        self.record.observe(topic, &bytes, now);
+        let to = match topic {
+            Topic::Truth => Some(Node::Perception),
+            Topic::Estimate | Topic::RobotState => Some(Node::Control),
+            Topic::Command => Some(Node::Bridge),
+            Topic::Status => None,
+        };
+        if let Some(to) = to {
+            self.send(to, Payload::Sample(topic, bytes));
+        }
+    }
+
+    /// Runs until virtual time `t_s` (seconds since the start).
+    pub fn run_until(&mut self, t_s: f64) -> Result<(), VirtualError> {
+        let end = (t_s * 1e6).round().max(0.0) as u64;
+        loop {
+            let next = self.next_event_us();
+            if next > end {
+                self.now_us = self.now_us.max(end);
+                return Ok(());
+            }
+            self.now_us = next;
+            self.step()?;
+        }
+    }
+
+    /// Runs for `duration_s` more seconds.
+    pub fn run_for(&mut self, duration_s: f64) -> Result<(), VirtualError> {
+        self.run_until(self.now_s() + duration_s)
+    }
+
+    fn next_event_us(&self) -> u64 {
+        let world = self.world.now_us() + self.world.period_us();
+        let mut next = world.min(self.next_tick_us);
+        if let Some((&(at, _), _)) = self.queue.first_key_value() {
+            next = next.min(at);
+        }
+        match &self.flight {
+            _ if self.bridge_dead => {}
+            Some(f) => next = next.min(f.server_at.unwrap_or(u64::MAX)).min(f.answer_at),
+            None => {
+                if let Some(t) = self.link.poll_timeout() {
+                    // A deadline already passed is served at the next microsecond.
+                    let t = t.micros.saturating_sub(INSTANT_ORIGIN_US).max(self.now_us + 1);
+                    next = next.min(t);
+                }
+            }
+        }
+        next
+    }
+
+    /// Everything due at `now_us`, in a fixed order: the world, the controller's side of the
+    /// request in flight, its answer, deliveries, the control tick, the bridge's next requests.
+    fn step(&mut self) -> Result<(), VirtualError> {
+        let now = self.now_us;
+        while self.world.now_us() + self.world.period_us() <= now {
+            self.world.step()?;
+            let twist = self.ur.lock().unwrap_or_else(|p| p.into_inner()).tcp_twist();
+            self.trace.push((self.world.now_us() as f64 * 1e-6, twist));
+            while let Some(c) = self.world.poll_frame() {
+                // Published when due; a frame's truth is what perception's stand-in sees.
+                let bytes = serde_json::to_vec(&c.truth)?;
+                self.publish(Topic::Truth, bytes);
+            }
+        }
+        self.serve_modbus();
+        while let Some(entry) = self.queue.first_entry() {
+            if entry.key().0 > now {
+                break;
+            }
+            let d = entry.remove();
+            if self.bridge_dead && d.to == Node::Bridge {
+                continue;
+            }
+            self.deliver(d)?;
+        }
+        if self.next_tick_us <= now {
+            self.tick()?;
+            self.next_tick_us += self.period_us;
+        }
+        self.drive_link()?;
+        Ok(())
+    }
+
+    fn deliver(&mut self, d: Delivery) -> Result<(), VirtualError> {
+        let (at, wall) = (instant(self.now_us), self.wall_us());
+        match (d.to, d.payload) {
+            (_, Payload::Publish(topic, bytes)) => self.publish(topic, bytes),
+            (Node::Control, Payload::Operator(cmd)) => {
+                self.ports.push_operator(at, cmd.into());
+            }
+            (Node::Control, Payload::Sample(Topic::Estimate, bytes)) => match serde_json::from_slice::<Estimate>(&bytes) {
+                Ok(m) => {
+                    let _: Receipt = self.ports.receive_estimate(&m, wall, at);
+                }
+                Err(_) => self.ports.receive_malformed(),
+            },
+            (Node::Control, Payload::Sample(Topic::RobotState, bytes)) => match serde_json::from_slice::<RobotState>(&bytes) {
+                Ok(m) => {
+                    let _: Receipt = self.ports.receive_robot_state(&m, wall, at);
+                }
+                Err(_) => self.ports.receive_malformed(),
+            },
+            (Node::Bridge, Payload::Sample(Topic::Command, bytes)) => {
+                let ev = match serde_json::from_slice::<TwistCommand>(&bytes) {
+                    Ok(c) => Event::Command(c),
+                    Err(e) => Event::Malformed(e.to_string()),
+                };
+                self.link.handle_events(at, wall, [ev]);
+            }
+            (Node::Bridge, Payload::Claim(id, alive)) => self.link.handle_events(at, wall, [Event::Claim(id, alive)]),
+            (Node::Perception, Payload::Sample(Topic::Truth, bytes)) => {
+                if let Ok(truth) = serde_json::from_slice::<SimTruth>(&bytes) {
+                    let est = self.truth.estimate(&truth);
+                    let delay = self.truth.options().delay.as_micros() as u64;
+                    let bytes = serde_json::to_vec(&est)?;
+                    let due = self.now_us + delay;
+                    self.enqueue(
+                        due,
+                        Delivery {
+                            to: Node::Perception,
+                            payload: Payload::Publish(Topic::Estimate, bytes),
+                        },
+                    );
+                }
+            }
+            // Nothing else is subscribed to.
+            (_, _) => {}
+        }
+        Ok(())
+    }
+
+    fn tick(&mut self) -> Result<(), VirtualError> {
+        let now = self.next_tick_us;
+        self.control.run_once(instant(now));
+        while let Some(cmd) = self.ports.pop_command() {
+            self.commands_produced += 1;
+            if !self.ports.is_muted() {
+                let bytes = serde_json::to_vec(&cmd)?;
+                self.publish(Topic::Command, bytes);
+            }
+        }
+        while self.ports.pop_event().is_some() {}
+        while let Some(w) = self.ports.pop_window() {
+            let status = self.ports.status(&w, self.wall_us());
+            let bytes = serde_json::to_vec(&status)?;
+            self.publish(Topic::Status, bytes);
+        }
+        Ok(())
+    }
+
+    /// The controller acts on the request in flight when its time comes; the answer reaches
+    /// the link at its own.
+    fn serve_modbus(&mut self) {
+        let now = self.now_us;
+        let dropped = self.connection.is_some_and(|g| g != self.link_faults.generation());
+        let Some(f) = self.flight.as_mut() else { return };
+        if f.server_at.is_some_and(|t| t <= now) {
+            f.server_at = None;
+            if !dropped {
+                let mut ur = self.ur.lock().unwrap_or_else(|p| p.into_inner());
+                f.result = match f.request {
+                    Request::Read { first, count } => Some(ur.read_registers(first, count).map_err(|e| format!("{e:?}"))),
+                    Request::WriteBlock(words) => Some(
+                        ur.write_registers(regs::SEQ_START, &words)
+                            .map(|()| Vec::new())
+                            .map_err(|e| format!("{e:?}")),
+                    ),
+                    Request::Connect | Request::Disconnect => None,
+                };
+            }
+        }
+        if f.answer_at > now {
+            return;
+        }
+        let Some(f) = self.flight.take() else { return };
+        let (at, wall) = (instant(now), self.wall_us());
+        let what = match f.request {
+            Request::Connect => "connecting".to_owned(),
+            Request::Read { first, count } => format!("reading {first}–{}", first + count - 1),
+            Request::WriteBlock(_) => "writing the command block".to_owned(),
+            Request::Disconnect => "disconnecting".to_owned(),
+        };
+        let fail = |cause: RequestFailure| Answer::Failed(RequestError::new(what.clone(), cause));
+        let io = |kind: std::io::ErrorKind, why: &str| RequestFailure::Io(std::io::Error::new(kind, why.to_owned()));
+        let timeout = Duration::from_micros(self.request_timeout_us);
+        match f.request {
+            Request::Connect => {
+                if self.link_faults.refuse_connections() {
+                    self.link_faults.note_refused();
+                    let a = fail(io(std::io::ErrorKind::ConnectionRefused, "refused (fault)"));
+                    self.link.handle_answer(at, wall, a);
+                } else {
+                    self.connection = Some(self.link_faults.generation());
+                    self.link.handle_answer(at, wall, Answer::Connected);
+                }
+            }
+            _ if f.timed_out => self.link.handle_answer(at, wall, fail(RequestFailure::TimedOut(timeout))),
+            _ if dropped => {
+                self.connection = None;
+                let a = fail(io(
+                    std::io::ErrorKind::ConnectionReset,
+                    "the controller closed the connection (fault)",
+                ));
+                self.link.handle_answer(at, wall, a);
+            }
+            Request::Read { .. } | Request::WriteBlock(_) => match f.result {
+                Some(Ok(words)) if matches!(f.request, Request::Read { .. }) => {
+                    self.link.handle_answer(at, wall, Answer::Registers(&words));
+                }
+                Some(Ok(_)) => self.link.handle_answer(at, wall, Answer::Written),
+                Some(Err(e)) => self
+                    .link
+                    .handle_answer(at, wall, fail(RequestFailure::Mismatch(format!("exception {e}")))),
+                None => self.link.handle_answer(at, wall, fail(RequestFailure::NotConnected)),
+            },
+            Request::Disconnect => {}
+        }
+    }
+
+    /// The bridge's requests, one at a time; its robot states published as they come.
+    fn drive_link(&mut self) -> Result<(), VirtualError> {
+        if self.bridge_dead {
+            return Ok(());
+        }
+        let (at, wall) = (instant(self.now_us), self.wall_us());
+        while self.flight.is_none() {
+            let Some(request) = self.link.poll_request(at, wall) else { break };
+            match request {
+                Request::Disconnect => {
+                    self.connection = None;
+                }
+                Request::Read { .. } | Request::WriteBlock(_) if self.connection.is_none() => {
+                    let e = RequestError::new("a request without a connection", RequestFailure::NotConnected);
+                    self.link.handle_answer(at, wall, Answer::Failed(e));
+                }
+                _ => {
+                    let m = self.options.modbus;
+                    let jitter = m.jitter.as_micros() as u64;
+                    let j = if jitter > 0 { self.rng.random_range(0..=jitter) } else { 0 };
+                    let extra = self.link_faults.latency().as_micros() as u64;
+                    let rtt = m.round_trip.as_micros() as u64 + j + extra;
+                    let timed_out = rtt > self.request_timeout_us && request != Request::Connect;
+                    let answer_at = self.now_us + if timed_out { self.request_timeout_us } else { rtt };
+                    self.flight = Some(InFlight {
+                        request,
+                        server_at: (request != Request::Connect).then_some(self.now_us + rtt / 2),
+                        answer_at,
+                        result: None,
+                        timed_out,
+                    });
+                }
+            }
+            self.publish_states()?;
+        }
+        self.publish_states()
+    }
+
+    fn publish_states(&mut self) -> Result<(), VirtualError> {
+        while let Some(state) = self.link.poll_publish() {
+            let bytes = serde_json::to_vec(&state)?;
+            self.publish(Topic::RobotState, bytes);
+            self.link.counters_mut().states_published += 1;
+        }
+        Ok(())
+    }
+}

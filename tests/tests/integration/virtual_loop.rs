@@ -1,0 +1,246 @@
+//! The closed loop in virtual time ([`VirtualCell`]): the world, the bridge's link, the control
+//! loop and the truth stand-in on one virtual clock with a seeded transport. Deterministic: no
+//! freeze watch, no retries; a failure names its seed and the command that replays it
+//! (`PLYFOLLOW_SEED=<seed>` runs every test here with that seed).
+#![allow(clippy::unwrap_used)]
+
+use plyfollow_core::Mode;
+use plyfollow_io::OperatorCommand;
+use plyfollow_sim::cell::{Record, shipped_config};
+use plyfollow_sim::virtual_cell::{NetOptions, VirtualCell, VirtualOptions};
+use plyfollow_tests::{DemoCheck, FOLLOW_DEMO_CHECKS, err_of, rest_error_words, within_rest};
+
+/// The seed: `PLYFOLLOW_SEED` when set (to replay a failure), else `default`.
+fn seed(default: u64) -> u64 {
+    match std::env::var("PLYFOLLOW_SEED") {
+        Ok(s) => s.parse().unwrap_or_else(|_| panic!("PLYFOLLOW_SEED={s:?} is not a number")),
+        Err(_) => default,
+    }
+}
+
+fn cell(scenario: &str, seed: u64, net: NetOptions) -> VirtualCell {
+    let mut o = VirtualOptions::new(shipped_config(), seed);
+    o.scenario = Some(scenario.to_owned());
+    o.net = net;
+    VirtualCell::new(o).unwrap_or_else(|e| panic!("building the virtual cell: {}", plyfollow_io::error_report(&e)))
+}
+
+/// Everything recorded, as text: Rust prints each f64 as the shortest string that reads back
+/// to the same bits, so equal text is a bit-identical record.
+fn fingerprint(r: &Record) -> String {
+    format!(
+        "{:?}\n{:?}\n{:?}\n{:?}\n{:?}\n{}",
+        r.truth, r.tcp, r.commands, r.statuses, r.robot, r.robot_count
+    )
+}
+
+fn run_follow_demo(cell: &mut VirtualCell, test: &str) {
+    let reference = cell.config.config.core.reference;
+    let hint = cell.replay_hint(test);
+    assert!(cell.enable(2.0).unwrap(), "the core did not leave Disabled; replay: {hint}");
+    let start = cell.record().tcp.last().unwrap().1;
+    for DemoCheck { at_s: t, what, axis, by } in FOLLOW_DEMO_CHECKS {
+        cell.run_until(t).unwrap();
+        let r = cell.record();
+        let d = r.mean_truth(0.5).unwrap();
+        let e = err_of(d, reference);
+        eprintln!("virtual, after the {what}: {}", rest_error_words(e));
+        assert!(
+            within_rest(d, reference),
+            "after the {what}: the true deformation {d:?} is not within 2 cm / 3° of the reference (errors {e:?}); replay: {hint}"
+        );
+        let moved = r.tcp.last().unwrap().1[axis] - start[axis];
+        assert!(
+            moved > 0.6 * by && moved < 1.4 * by,
+            "after the {what}: the TCP moved {moved:+.3} along base axis {axis}, the person {by:+.3}; replay: {hint}"
+        );
+        let s = r.last_status().unwrap();
+        assert_eq!(s.mode, Mode::Following, "after the {what}: {}; replay: {hint}", s.status);
+    }
+}
+
+#[test]
+fn the_robot_follows_each_motion_in_virtual_time() {
+    let mut c = cell("follow_demo", seed(1), NetOptions::default());
+    run_follow_demo(&mut c, "the_robot_follows_each_motion_in_virtual_time");
+    let r = c.record();
+    assert_eq!(r.malformed, 0);
+    let l = &c.config.config.core.limits;
+    for (_, cmd) in &r.commands {
+        let v = (cmd.twist[0].powi(2) + cmd.twist[1].powi(2) + cmd.twist[2].powi(2)).sqrt();
+        let w = (cmd.twist[3].powi(2) + cmd.twist[4].powi(2) + cmd.twist[5].powi(2)).sqrt();
+        assert!(
+            v <= l.linear_speed + 1e-9 && w <= l.angular_speed + 1e-9,
+            "command {cmd:?} beyond the limits"
+        );
+    }
+    // The bridge wrote the commands: no expiry, no refusal on a clean transport.
+    let k = c.link().counters();
+    eprintln!("virtual follow_demo: bridge {k:?}; control {:?}", c.control_counters());
+    assert_eq!(k.commands_expired, 0, "{k:?}");
+    assert!(k.commands_written > 3000, "{k:?}");
+}
+
+#[test]
+fn the_same_seed_gives_the_same_run_bit_for_bit_and_another_seed_another() {
+    let net = NetOptions {
+        loss: 0.02,
+        duplicate: 0.02,
+        ..NetOptions::default()
+    };
+    let run = |seed: u64| {
+        let mut c = cell("follow_demo", seed, net);
+        assert!(c.enable(2.0).unwrap());
+        c.run_until(8.0).unwrap();
+        fingerprint(c.record())
+    };
+    let (a, b, other) = (run(7), run(7), run(8));
+    assert!(a.len() > 100_000, "a record of {} bytes", a.len());
+    assert!(a == b, "two runs with seed 7 differ");
+    assert!(a != other, "seeds 7 and 8 gave the same run: the seed reaches nothing");
+}
+
+/// Enables a `follow_demo` cell and runs to 4 s, mid-way through the 0.30 m step back, when the
+/// robot moves at about its fastest; returns the TCP's speed (m/s).
+fn follow_into_the_step_back(c: &mut VirtualCell) -> f64 {
+    assert!(c.enable(2.0).unwrap());
+    c.run_until(4.0).unwrap();
+    let s = c.record().last_status().unwrap();
+    assert_eq!(s.mode, Mode::Following, "{}", s.status);
+    let speed = c.record().tcp_speed(0.1).unwrap();
+    assert!(speed > 0.03, "the robot should be following, at {speed} m/s");
+    speed
+}
+
+fn norm3(v: &[f64]) -> f64 {
+    (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
+}
+
+/// From `from_s` on: when the controller's TCP came to rest for good (s), its top linear speed
+/// (m/s: where the deceleration began), and the largest linear and angular acceleration on the
+/// way (m/s², rad/s²), from its cycle-by-cycle twist.
+fn stop_of(c: &VirtualCell, from_s: f64) -> (f64, f64, f64, f64) {
+    let t: Vec<_> = c.robot_trace().iter().filter(|s| s.0 >= from_s).collect();
+    let rest = t
+        .iter()
+        .rposition(|s| norm3(&s.1[..3]) > 1e-6 || norm3(&s.1[3..]) > 1e-6)
+        .map_or(from_s, |i| t.get(i + 1).map_or(f64::INFINITY, |s| s.0));
+    let top = t.iter().map(|s| norm3(&s.1[..3])).fold(0.0, f64::max);
+    let (mut lin, mut ang) = (0.0f64, 0.0f64);
+    for w in t.windows(2) {
+        let dt = w[1].0 - w[0].0;
+        let d: Vec<f64> = (0..6).map(|i| w[1].1[i] - w[0].1[i]).collect();
+        lin = lin.max(norm3(&d[..3]) / dt);
+        ang = ang.max(norm3(&d[3..]) / dt);
+    }
+    (rest, top, lin, ang)
+}
+
+#[test]
+fn when_the_control_node_goes_silent_the_bridge_stops_the_robot_in_virtual_time() {
+    let test = "when_the_control_node_goes_silent_the_bridge_stops_the_robot_in_virtual_time";
+    let mut c = cell("follow_demo", seed(3), NetOptions::default());
+    let hint = c.replay_hint(test);
+    let speed = follow_into_the_step_back(&mut c);
+    let silent_at = c.now_s();
+    c.mute_control(true);
+    c.run_for(2.0).unwrap();
+    let (rest, top, lin, ang) = stop_of(&c, silent_at);
+    let l = c.config.config.core.limits;
+    // The last command's validity, then the bridge's ramp at the configured deceleration from
+    // the top speed, plus one control period for the ramp's steps.
+    let valid_s = c.config.config.control.command_valid_for_ms * 1e-3;
+    let bound = valid_s + top / l.linear_acceleration + 0.008;
+    eprintln!(
+        "virtual silent control: {speed:.3} m/s (top {top:.3}), at rest {:.3} s later (bound {bound:.3} s), at most {lin:.3} m/s², {ang:.3} rad/s²",
+        rest - silent_at
+    );
+    assert!(
+        rest - silent_at <= bound,
+        "at rest {:.3} s after silence; bound {bound:.3} s; replay: {hint}",
+        rest - silent_at
+    );
+    assert!(lin <= l.linear_acceleration * 1.01, "{lin} m/s² on the way; replay: {hint}");
+    assert!(ang <= l.angular_acceleration * 1.01, "{ang} rad/s² on the way; replay: {hint}");
+    // The bridge wrote mode 0 (3: stopped by mode), not the follower's watchdog (2).
+    assert_eq!(c.follower_status(), 3, "replay: {hint}");
+    assert!(c.link().counters().commands_expired >= 1, "{:?}", c.link().counters());
+}
+
+#[test]
+fn when_the_bridge_dies_the_followers_watchdog_stops_the_robot_in_virtual_time() {
+    let test = "when_the_bridge_dies_the_followers_watchdog_stops_the_robot_in_virtual_time";
+    let mut c = cell("follow_demo", seed(4), NetOptions::default());
+    let hint = c.replay_hint(test);
+    let speed = follow_into_the_step_back(&mut c);
+    let died_at = c.now_s();
+    c.kill_bridge();
+    c.run_for(2.0).unwrap();
+    let (rest, top, lin, _) = stop_of(&c, died_at);
+    let l = c.config.config.core.limits;
+    // The follower's watchdog (command_timeout_ms after the last block), then its stopl at the
+    // last block's deceleration from the top speed, plus one control period.
+    let timeout_s = f64::from(c.config.config.ur.command_timeout_ms) * 1e-3;
+    let bound = timeout_s + top / l.linear_acceleration + 0.008;
+    eprintln!(
+        "virtual dead bridge: {speed:.3} m/s (top {top:.3}), at rest {:.3} s later (bound {bound:.3} s), at most {lin:.3} m/s²",
+        rest - died_at
+    );
+    assert!(
+        rest - died_at <= bound,
+        "at rest {:.3} s after the bridge died; bound {bound:.3} s; replay: {hint}",
+        rest - died_at
+    );
+    assert!(lin <= l.linear_acceleration * 1.01, "{lin} m/s² on the way; replay: {hint}");
+    assert_eq!(c.follower_status(), 2, "the watchdog (2) stopped it; replay: {hint}");
+    // The control node sees the robot state go stale and faults.
+    let s = c.record().last_status().unwrap();
+    assert_eq!((s.mode, s.status_code), (Mode::Fault, 105), "{}; replay: {hint}", s.status);
+}
+
+#[test]
+fn a_protective_stop_faults_the_core_and_reset_works_only_after_unlock_in_virtual_time() {
+    let mut c = cell("stand_still", seed(5), NetOptions::default());
+    assert!(c.enable(2.0).unwrap());
+    c.inject(plyfollow_world::ur::Fault::ProtectiveStop, None).unwrap();
+    let faulted = c.wait_for(1.0, |r| {
+        r.last_status().is_some_and(|s| s.mode == Mode::Fault && s.status_code == 102)
+    });
+    assert!(faulted.unwrap().is_some(), "no fault 102: {:?}", c.record().last_status());
+    c.operator(OperatorCommand::Reset);
+    c.run_for(0.5).unwrap();
+    let s = c.record().last_status().unwrap();
+    assert_eq!((s.mode, s.status_code), (Mode::Fault, 102), "reset must be refused before unlock");
+    assert!(c.unlock());
+    c.run_for(0.3).unwrap();
+    c.operator(OperatorCommand::Reset);
+    let disabled = c.wait_for(1.0, |r| r.last_status().is_some_and(|s| s.mode == Mode::Disabled));
+    assert!(disabled.unwrap().is_some(), "{:?}", c.record().last_status());
+    assert!(c.enable(2.0).unwrap(), "enable after the reset");
+}
+
+#[test]
+fn set_reference_while_following_moves_the_rest_and_an_operator_stop_latches_in_virtual_time() {
+    let mut c = cell("stand_still", seed(6), NetOptions::default());
+    let reference = c.config.config.core.reference;
+    assert!(c.enable(2.0).unwrap());
+    let start = c.record().tcp.last().unwrap().1;
+    let new_ref = plyfollow_core::Deformation::new(reference.x, reference.y + 0.06, reference.z, reference.ry, reference.rz);
+    c.operator(OperatorCommand::SetReference { reference: new_ref });
+    let at_rest = c.wait_for(6.0, |r| r.mean_truth(0.3).is_some_and(|d| within_rest(d, new_ref)));
+    assert!(at_rest.unwrap().is_some(), "the ply never reached the new rest");
+    let moved = c.record().tcp.last().unwrap().1[1] - start[1];
+    assert!(moved < -0.03, "the robot should have moved −y, moved {moved:+.3}");
+    c.operator(OperatorCommand::Stop);
+    let stopped = c.wait_for(1.0, |r| {
+        r.last_status().is_some_and(|s| s.mode == Mode::Fault && s.status_code == 108)
+    });
+    assert!(stopped.unwrap().is_some());
+    c.operator(OperatorCommand::Enable);
+    c.run_for(0.4).unwrap();
+    assert_eq!(
+        c.record().last_status().unwrap().status_code,
+        108,
+        "enable alone must not clear an operator stop"
+    );
+}
