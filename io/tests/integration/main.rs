@@ -8,6 +8,7 @@
 mod cli;
 mod common;
 mod control_node;
+mod decoders;
 mod estimator;
 mod guard;
 mod link;
