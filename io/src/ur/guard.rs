@@ -201,13 +201,26 @@ pub enum Refusal {
     AccelerationRegister,
     /// The command arrived after its deadline.
     Expired,
+    /// Not newer than a command of the same session already seen (a repeat, or one a newer
+    /// command overtook): the newer one is in force, so it does not stop the robot.
+    Stale,
 }
 
 impl Refusal {
     /// Whether the refusal stops the robot (the holder's own bad commands); commands from
     /// anyone else, and payloads that name no session, are only refused.
     pub fn stops(self) -> bool {
-        !matches!(self, Refusal::ForeignSession | Refusal::NoHolder | Refusal::Malformed)
+        !matches!(
+            self,
+            Refusal::ForeignSession | Refusal::NoHolder | Refusal::Malformed | Refusal::Stale
+        )
+    }
+
+    /// Whether the command came from someone other than the holder (another session, none
+    /// holding, or no session named): counted apart, as a sign of a publisher that should not
+    /// be there.
+    pub fn is_foreign(self) -> bool {
+        matches!(self, Refusal::ForeignSession | Refusal::NoHolder | Refusal::Malformed)
     }
 
     /// The reason in words.
@@ -223,6 +236,7 @@ impl Refusal {
             Refusal::AngularAcceleration => "beyond the angular acceleration limit from the last written twist",
             Refusal::AccelerationRegister => "its acceleration is not positive or above the configured limit",
             Refusal::Expired => "arrived after its deadline",
+            Refusal::Stale => "not newer than a command of its session already seen (a repeat or overtaken)",
         }
     }
 }
@@ -317,6 +331,8 @@ pub struct Guard {
     written: Option<Written>,
     motion: Motion,
     pending: Option<Pending>,
+    /// The newest command seen from the holder: its session and `seq`.
+    newest: Option<(SessionId, u64)>,
     status: GuardStatus,
 }
 
@@ -347,6 +363,7 @@ impl Guard {
             limits,
             claims: Vec::new(),
             holder_gone: None,
+            newest: None,
             written: None,
             motion: Motion::Rest,
             pending: None,
@@ -453,6 +470,14 @@ impl Guard {
             Some(h) if h != c.session => return self.refuse(Refusal::ForeignSession, seq, session),
             Some(_) => {}
         }
+        // Only ever forward: a repeated or overtaken command never replaces a newer one.
+        if let Some((from, newest)) = self.newest
+            && from == c.session
+            && c.seq <= newest
+        {
+            return self.refuse(Refusal::Stale, seq, session);
+        }
+        self.newest = Some((c.session, c.seq));
         let Some(last) = self.written else {
             return Verdict::LinkDown;
         };
@@ -660,7 +685,7 @@ impl Guard {
 
     fn refuse(&mut self, reason: Refusal, seq: Option<u64>, session: Option<SessionId>) -> Verdict {
         self.status.refused += 1;
-        if !reason.stops() {
+        if reason.is_foreign() {
             self.status.refused_foreign += 1;
         }
         self.status.last_refusal = Some(RefusalReport { reason, seq, session });

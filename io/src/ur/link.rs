@@ -326,7 +326,7 @@ impl Link {
             Verdict::LinkDown => k.commands_link_down += 1,
             Verdict::Refused(r) => {
                 k.commands_refused += 1;
-                if !r.stops() {
+                if r.is_foreign() {
                     k.commands_foreign += 1;
                 }
                 if r == Refusal::Expired {

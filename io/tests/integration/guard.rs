@@ -204,7 +204,7 @@ impl Harness {
                 let wall = WALL0 + self.now;
                 let c = TwistCommand {
                     session: *from,
-                    seq: 1,
+                    seq: next_seq(),
                     stamp_us: (wall as i64 + stamp_offset_us) as u64,
                     valid_for_us: *valid_for_us,
                     mode: if *stop { CommandMode::Stop } else { CommandMode::Follow },
@@ -344,10 +344,24 @@ fn defaults() -> GuardLimits {
     }
 }
 
+/// Sequence numbers for the tests' commands: every command is newer than the last (the guard
+/// refuses a repeat or an overtaken one as stale).
+static SEQ: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
+
+fn next_seq() -> u64 {
+    SEQ.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
+}
+
+/// `c` again as a new command (the next sequence number).
+fn fresh(mut c: TwistCommand) -> TwistCommand {
+    c.seq = next_seq();
+    c
+}
+
 fn command(from: SessionId, twist: [f64; 6], wall: u64) -> TwistCommand {
     TwistCommand {
         session: from,
-        seq: 7,
+        seq: next_seq(),
         stamp_us: wall,
         valid_for_us: 50_000,
         mode: CommandMode::Follow,
@@ -450,34 +464,63 @@ fn each_refusal_names_its_reason() {
     let wall = WALL0 + h.now;
     let mut c = command(HOLDER, [0.2, 0.2, 0.0, 0.0, 0.0, 0.0], wall);
     assert_eq!(
-        h.g.handle_command(now, wall, &c),
+        h.g.handle_command(now, wall, &fresh(c)),
         Verdict::Refused(Refusal::LinearSpeed),
         "0.28 m/s norm"
     );
     c.twist = [0.0, 0.0, 0.0, 0.0, 0.0, 0.6];
-    assert_eq!(h.g.handle_command(now, wall, &c), Verdict::Refused(Refusal::AngularSpeed));
+    assert_eq!(h.g.handle_command(now, wall, &fresh(c)), Verdict::Refused(Refusal::AngularSpeed));
     c.twist = [0.0, 0.0, f64::NAN, 0.0, 0.0, 0.0];
-    assert_eq!(h.g.handle_command(now, wall, &c), Verdict::Refused(Refusal::NotEncodable));
+    assert_eq!(h.g.handle_command(now, wall, &fresh(c)), Verdict::Refused(Refusal::NotEncodable));
     c.twist = [0.01, 0.0, 0.0, 0.0, 0.0, 0.0];
     c.acceleration = 40.0;
-    assert_eq!(h.g.handle_command(now, wall, &c), Verdict::Refused(Refusal::AccelerationRegister));
+    assert_eq!(
+        h.g.handle_command(now, wall, &fresh(c)),
+        Verdict::Refused(Refusal::AccelerationRegister)
+    );
     c.acceleration = 0.5;
     c.angular_acceleration = 1.5;
-    assert_eq!(h.g.handle_command(now, wall, &c), Verdict::Refused(Refusal::AccelerationRegister));
+    assert_eq!(
+        h.g.handle_command(now, wall, &fresh(c)),
+        Verdict::Refused(Refusal::AccelerationRegister)
+    );
     c.angular_acceleration = 1.0;
     c.stamp_us = wall - 60_000;
-    assert_eq!(h.g.handle_command(now, wall, &c), Verdict::Refused(Refusal::Expired));
+    assert_eq!(h.g.handle_command(now, wall, &fresh(c)), Verdict::Refused(Refusal::Expired));
     c.stamp_us = wall;
-    assert!(matches!(h.g.handle_command(now, wall, &c), Verdict::Accepted { .. }));
+    assert!(matches!(h.g.handle_command(now, wall, &fresh(c)), Verdict::Accepted { .. }));
     h.g.handle_claim(now, HOLDER, false);
     let later = Instant::from_micros(h.now + defaults().claim_grace_us);
     let wall = wall + defaults().claim_grace_us;
     c.stamp_us = wall;
-    assert_eq!(h.g.handle_command(later, wall, &c), Verdict::Refused(Refusal::NoHolder));
+    assert_eq!(h.g.handle_command(later, wall, &fresh(c)), Verdict::Refused(Refusal::NoHolder));
     assert_eq!(h.g.status().refused, 7);
     for r in [Refusal::ForeignSession, Refusal::NoHolder, Refusal::Malformed] {
         assert!(!r.stops(), "{r:?}: someone else's command must not stop the holder's motion");
     }
+}
+
+/// A command repeated, or overtaken by a newer one of its session, is refused as stale and
+/// does not stop the robot; a newer one is taken; another session's numbering is its own.
+#[test]
+fn a_repeated_or_overtaken_command_is_stale() {
+    let mut h = Harness::new(defaults());
+    let now = Instant::from_micros(h.now);
+    let wall = WALL0 + h.now;
+    let c = command(HOLDER, [0.004, 0.0, 0.0, 0.0, 0.0, 0.0], wall);
+    assert!(matches!(h.g.handle_command(now, wall, &c), Verdict::Accepted { .. }));
+    assert_eq!(h.g.handle_command(now, wall, &c), Verdict::Refused(Refusal::Stale), "a repeat");
+    let older = TwistCommand { seq: c.seq - 1, ..c };
+    assert_eq!(h.g.handle_command(now, wall, &older), Verdict::Refused(Refusal::Stale), "overtaken");
+    assert!(!Refusal::Stale.stops());
+    assert!(!h.g.status().stopping);
+    assert!(matches!(h.g.handle_command(now, wall, &fresh(c)), Verdict::Accepted { .. }));
+    let stray = TwistCommand {
+        session: SessionId(0xbad),
+        seq: 1,
+        ..c
+    };
+    assert_eq!(h.g.handle_command(now, wall, &stray), Verdict::Refused(Refusal::ForeignSession));
 }
 
 /// The bound the README states for the defaults (50 ms validity, 16 ms pacing, 8 ms steps,

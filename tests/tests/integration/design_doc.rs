@@ -509,7 +509,7 @@ fn messages() -> Vec<(&'static str, serde_json::Value)> {
 }
 
 /// Every refusal reason, in declaration order.
-const REFUSALS: [Refusal; 10] = [
+const REFUSALS: [Refusal; 11] = [
     Refusal::ForeignSession,
     Refusal::NoHolder,
     Refusal::Malformed,
@@ -520,6 +520,7 @@ const REFUSALS: [Refusal; 10] = [
     Refusal::AngularAcceleration,
     Refusal::AccelerationRegister,
     Refusal::Expired,
+    Refusal::Stale,
 ];
 
 /// The position of `r` in `REFUSALS`. The match fails to compile when the guard gains a reason.
@@ -535,6 +536,7 @@ fn refusal_index(r: Refusal) -> usize {
         Refusal::AngularAcceleration => 7,
         Refusal::AccelerationRegister => 8,
         Refusal::Expired => 9,
+        Refusal::Stale => 10,
     }
 }
 

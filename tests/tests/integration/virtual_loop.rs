@@ -244,3 +244,29 @@ fn set_reference_while_following_moves_the_rest_and_an_operator_stop_latches_in_
         "enable alone must not clear an operator stop"
     );
 }
+
+#[test]
+fn the_robot_follows_each_motion_through_a_lossy_jittery_network_in_virtual_time() {
+    // Every Zenoh hop 1–4 ms (samples overtake each other), 5 % lost, 5 % delivered twice.
+    let net = NetOptions {
+        latency: std::time::Duration::from_millis(1),
+        jitter: std::time::Duration::from_millis(3),
+        loss: 0.05,
+        duplicate: 0.05,
+    };
+    let mut c = cell("follow_demo", seed(2), net);
+    run_follow_demo(
+        &mut c,
+        "the_robot_follows_each_motion_through_a_lossy_jittery_network_in_virtual_time",
+    );
+    let k = c.link().counters();
+    eprintln!("virtual lossy follow_demo: bridge {k:?}");
+    // Repeated (and any overtaken) commands were refused as stale, never executed again or out
+    // of order, and counted apart from foreign ones; none expired: a lost command is covered by
+    // the next one within its validity.
+    assert!(k.commands_refused > 0, "{k:?}");
+    assert_eq!(k.commands_foreign, 0, "{k:?}");
+    let last = c.link().guard().status().last_refusal.unwrap();
+    assert_eq!(last.reason, plyfollow_io::ur::Refusal::Stale, "{last:?}");
+    assert_eq!(k.commands_expired, 0, "{k:?}");
+}
