@@ -314,7 +314,7 @@ impl VirtualCell {
 
     /// The command that replays this run (for failure messages).
     pub fn replay_hint(&self, test: &str) -> String {
-        format!("PLYFOLLOW_SEED={} cargo test --workspace --test integration {test}", self.seed)
+        format!("PLYFOLLOW_SEED={} cargo test --workspace --test virtual_loop {test}", self.seed)
     }
 
     /// Virtual time, seconds since the start.

@@ -13,4 +13,3 @@ mod ur_bridge;
 mod ur_check;
 mod ur_standin;
 mod urscript_rules;
-mod virtual_loop;

@@ -1,7 +1,9 @@
 //! The closed loop in virtual time ([`VirtualCell`]): the world, the bridge's link, the control
 //! loop and the truth stand-in on one virtual clock with a seeded transport. Deterministic: no
 //! freeze watch, no retries; a failure names its seed and the command that replays it
-//! (`PLYFOLLOW_SEED=<seed>` runs every test here with that seed).
+//! (`PLYFOLLOW_SEED=<seed>` runs every test here with that seed). Its own test binary: these
+//! keep a core busy each, and the wall-clock tests of `integration` must not share the CPU
+//! with them.
 #![allow(clippy::unwrap_used)]
 
 use plyfollow_core::Mode;
