@@ -180,8 +180,8 @@ struct InFlight {
     /// When the controller acts on it (`None` once it has).
     server_at: Option<u64>,
     answer_at: u64,
-    /// The controller's answer (registers read, or the exception).
-    result: Option<Result<Vec<u16>, String>>,
+    /// The controller's answer (registers read, or its Modbus exception).
+    result: Option<Result<Vec<u16>, RequestFailure>>,
     /// The request ran past the bridge's request timeout: it fails then. One that times out
     /// before the controller acts on it is never acted on (over TCP a late write may still
     /// land after the bridge gave up: not modelled).
@@ -626,11 +626,11 @@ impl VirtualCell {
             if !dropped {
                 let mut ur = self.ur.lock().unwrap_or_else(|p| p.into_inner());
                 f.result = match f.request {
-                    Request::Read { first, count } => Some(ur.read_registers(first, count).map_err(|e| format!("{e:?}"))),
+                    Request::Read { first, count } => Some(ur.read_registers(first, count).map_err(RequestFailure::Exception)),
                     Request::WriteBlock(words) => Some(
                         ur.write_registers(regs::SEQ_START, &words)
                             .map(|()| Vec::new())
-                            .map_err(|e| format!("{e:?}")),
+                            .map_err(RequestFailure::Exception),
                     ),
                     Request::Connect | Request::Disconnect => None,
                 };
@@ -641,13 +641,7 @@ impl VirtualCell {
         }
         let Some(f) = self.flight.take() else { return };
         let (at, wall) = (instant(now), self.wall_us());
-        let what = match f.request {
-            Request::Connect => "connecting".to_owned(),
-            Request::Read { first, count } => format!("reading {first}–{}", first + count - 1),
-            Request::WriteBlock(_) => "writing the command block".to_owned(),
-            Request::Disconnect => "disconnecting".to_owned(),
-        };
-        let fail = |cause: RequestFailure| Answer::Failed(RequestError::new(what.clone(), cause));
+        let fail = |cause: RequestFailure| Answer::Failed(RequestError::new(f.request.describe(), cause));
         let io = |kind: std::io::ErrorKind, why: &str| RequestFailure::Io(std::io::Error::new(kind, why.to_owned()));
         let timeout = Duration::from_micros(self.request_timeout_us);
         match f.request {
@@ -675,9 +669,7 @@ impl VirtualCell {
                     self.link.handle_answer(at, wall, Answer::Registers(&words));
                 }
                 Some(Ok(_)) => self.link.handle_answer(at, wall, Answer::Written),
-                Some(Err(e)) => self
-                    .link
-                    .handle_answer(at, wall, fail(RequestFailure::Mismatch(format!("exception {e}")))),
+                Some(Err(e)) => self.link.handle_answer(at, wall, fail(e)),
                 None => self.link.handle_answer(at, wall, fail(RequestFailure::NotConnected)),
             },
             Request::Disconnect => {}
@@ -697,7 +689,7 @@ impl VirtualCell {
                     self.connection = None;
                 }
                 Request::Read { .. } | Request::WriteBlock(_) if self.connection.is_none() => {
-                    let e = RequestError::new("a request without a connection", RequestFailure::NotConnected);
+                    let e = RequestError::new(request.describe(), RequestFailure::NotConnected);
                     self.link.handle_answer(at, wall, Answer::Failed(e));
                 }
                 _ => {

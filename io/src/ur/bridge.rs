@@ -507,11 +507,11 @@ impl LinkTask {
             },
             Request::Read { first, count } => match self.ctx.as_mut() {
                 Some(ctx) => request::read(ctx, first, count, timeout).await,
-                None => Err(not_connected(format!("reading {first}–{}", first + count - 1))),
+                None => Err(not_connected(request.describe())),
             },
             Request::WriteBlock(words) => match self.ctx.as_mut() {
                 Some(ctx) => request::write(ctx, regs::SEQ_START, &words, timeout).await.map(|()| Vec::new()),
-                None => Err(not_connected("writing the command block".to_owned())),
+                None => Err(not_connected(request.describe())),
             },
         };
         let (now, wall) = (self.now(), wall_us());

@@ -210,10 +210,7 @@ impl Refusal {
     /// Whether the refusal stops the robot (the holder's own bad commands); commands from
     /// anyone else, and payloads that name no session, are only refused.
     pub fn stops(self) -> bool {
-        !matches!(
-            self,
-            Refusal::ForeignSession | Refusal::NoHolder | Refusal::Malformed | Refusal::Stale
-        )
+        !(self.is_foreign() || self == Refusal::Stale)
     }
 
     /// Whether the command came from someone other than the holder (another session, none

@@ -73,6 +73,18 @@ pub enum Request {
     Disconnect,
 }
 
+impl Request {
+    /// The request in words, as its failures name it (`reading 400–405`).
+    pub fn describe(&self) -> String {
+        match *self {
+            Request::Connect => "connecting".to_owned(),
+            Request::Read { first, count } => super::request::reading(first, count),
+            Request::WriteBlock(_) => "writing the command block".to_owned(),
+            Request::Disconnect => "disconnecting".to_owned(),
+        }
+    }
+}
+
 /// The answer to the request in flight.
 #[derive(Debug)]
 pub enum Answer<'a> {

@@ -61,9 +61,14 @@ impl RequestError {
     }
 }
 
+/// A read in words, as its failures name it: `reading 400–405`.
+pub fn reading(first: u16, count: u16) -> String {
+    format!("reading {first}–{}", first.saturating_add(count.saturating_sub(1)))
+}
+
 /// Reads `count` holding registers from `first` (function 3), within `timeout`.
 pub async fn read(ctx: &mut Context, first: u16, count: u16, timeout: Duration) -> Result<Vec<u16>, RequestError> {
-    let what = format!("reading {first}–{}", first + count - 1);
+    let what = reading(first, count);
     let words = answer(
         tokio::time::timeout(timeout, ctx.read_holding_registers(first, count)).await,
         timeout,
