@@ -23,6 +23,7 @@ fn robot(measured: Instant, k: u64) -> RobotState {
         protective_stop: false,
         emergency_stop: false,
         safety_mode: plyfollow_core::SafetyMode::Normal,
+        follower_taking: true,
         executing: true,
     }
 }

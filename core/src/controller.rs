@@ -55,6 +55,10 @@ pub struct RobotState {
     pub emergency_stop: bool,
     /// The controller's safety mode (register 266): anything but normal or reduced is a stop.
     pub safety_mode: SafetyMode,
+    /// The follower program takes the commands written to it (the UR bridge saw it take every
+    /// block within its watchdog time). When it does not, its program is not running or the
+    /// registers do not reach it: a fault, as a stopped robot is.
+    pub follower_taking: bool,
     /// The robot executes this controller's commands (nothing between, such as the UR bridge's
     /// guard, is stopping it on its own). While it does
     /// not, the command is held at zero (no fault): when execution resumes, the command ramps up
@@ -225,6 +229,8 @@ pub enum FaultCause {
     OperatorStop,
     /// The computed command was not finite (a defect; never seen in the property tests).
     NonFiniteCommand,
+    /// The follower program does not take the commands written to it.
+    FollowerStalled,
 }
 
 impl FaultCause {
@@ -240,6 +246,7 @@ impl FaultCause {
             FaultCause::EstimateTimeout => 7,
             FaultCause::OperatorStop => 8,
             FaultCause::NonFiniteCommand => 9,
+            FaultCause::FollowerStalled => 15,
             FaultCause::EstimateOutsideEnvelope(a) => 10 + a as u16,
             // 20 + UR's number (23 … 33); a number UR does not list: 39.
             FaultCause::SafetyStop(m) => match m {
@@ -264,6 +271,7 @@ impl fmt::Display for FaultCause {
             FaultCause::EstimateTimeout => f.write_str("no fresh estimate within fault_after"),
             FaultCause::OperatorStop => f.write_str("operator stop"),
             FaultCause::NonFiniteCommand => f.write_str("computed command was not finite"),
+            FaultCause::FollowerStalled => f.write_str("the follower program does not take the commands"),
         }
     }
 }
@@ -487,6 +495,7 @@ struct RobotFlags {
     protective_stop: bool,
     emergency_stop: bool,
     safety_mode: SafetyMode,
+    follower_taking: bool,
     executing: bool,
 }
 
@@ -643,8 +652,9 @@ impl Controller {
 
     /// The robot has stopped by itself (or is about to): the command goes to zero at once.
     fn robot_halted(&self) -> bool {
-        self.robot
-            .is_some_and(|r| r.emergency_stop || r.protective_stop || !r.running || !r.safety_mode.allows_motion() || !r.executing)
+        self.robot.is_some_and(|r| {
+            r.emergency_stop || r.protective_stop || !r.running || !r.safety_mode.allows_motion() || !r.follower_taking || !r.executing
+        })
     }
 
     /// The first robot condition that forbids motion, if any.
@@ -660,6 +670,8 @@ impl Controller {
             Some(FaultCause::SafetyStop(r.safety_mode))
         } else if !r.running {
             Some(FaultCause::RobotNotRunning)
+        } else if !r.follower_taking {
+            Some(FaultCause::FollowerStalled)
         } else if self.robot_invalid {
             Some(FaultCause::RobotStateInvalid)
         } else if now
@@ -708,6 +720,7 @@ impl Controller {
             | FaultCause::RobotNotRunning
             | FaultCause::SafetyStop(_)
             | FaultCause::RobotStateInvalid
+            | FaultCause::FollowerStalled
             | FaultCause::RobotStateTimeout => self.robot_cause(now).is_some(),
             FaultCause::EstimateNonFinite | FaultCause::EstimateOutsideEnvelope(_) => self.estimate_problem.is_some(),
             FaultCause::EstimateTimeout => self.estimate_age(now).is_none_or(|age| age > self.params.watchdog.fault_after_us),
@@ -786,6 +799,7 @@ impl Controller {
             protective_stop: s.protective_stop,
             emergency_stop: s.emergency_stop,
             safety_mode: s.safety_mode,
+            follower_taking: s.follower_taking,
             executing: s.executing,
         });
         let pose = s.flange.to_isometry();

@@ -13,7 +13,7 @@
 //! let mut c = Controller::new(Params::default()).unwrap();
 //! let t0 = Instant::from_millis(1_000);
 //! let robot = RobotState { measured: t0, flange: PoseVec::IDENTITY, running: true, protective_stop: false, emergency_stop: false,
-//!     safety_mode: SafetyMode::Normal, executing: true };
+//!     safety_mode: SafetyMode::Normal, follower_taking: true, executing: true };
 //! c.handle_robot_state(t0, robot);
 //! c.handle_estimate(t0, Estimate { captured: t0, value: Deformation::new(0.0, 0.70, 0.0, 0.0, 0.0), spread: PerAxis::default() });
 //! c.handle_operator(t0, Operator::Enable);

@@ -214,6 +214,8 @@ pub enum Topic {
     Status,
     /// `robot/state`.
     RobotState,
+    /// `camera/depth` (not recorded: only the virtual cell's perception node reads it).
+    Depth,
 }
 
 impl Topic {
@@ -228,6 +230,7 @@ impl Topic {
             Topic::Command => keys.control_command(),
             Topic::Status => keys.control_status(),
             Topic::RobotState => keys.robot_state(),
+            Topic::Depth => keys.camera_depth(),
         }
     }
 }
@@ -284,6 +287,7 @@ impl Record {
                     self.robot_count += 1;
                 }
             }
+            Topic::Depth => {}
         }
     }
 

@@ -10,7 +10,7 @@ use plyfollow_io::Stats;
 use serde::Serialize;
 use thiserror::Error;
 
-use crate::cell::Record;
+use crate::cell::{EstimatorChoice, Record};
 
 /// Distance of one parameter from the reference over a run (metres or radians).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
@@ -419,16 +419,12 @@ pub enum DemoError {
 /// progress bar, stops everything, prints the summary and writes `demo-<scenario>.png`,
 /// `summary-<scenario>.txt` and `summary-<scenario>.json` into `out`.
 pub async fn run_demo(opts: crate::cell::CellOptions, out: &Path, progress: bool) -> Result<Summary, DemoError> {
-    use crate::cell::{EstimatorChoice, SilCell};
+    use crate::cell::SilCell;
     std::fs::create_dir_all(out).map_err(|source| DemoError::Write {
         path: out.to_owned(),
         source,
     })?;
-    let estimator = match &opts.estimator {
-        EstimatorChoice::Model(Some(d)) => format!("model {}", d.display()),
-        EstimatorChoice::Model(None) => "model (perception.model)".to_owned(),
-        EstimatorChoice::Truth(t) => truth_words(t),
-    };
+    let estimator = estimator_words(&opts.estimator);
     let cell = SilCell::start(opts).await?;
     let scenario = cell.sim.config.scenario.clone();
     let reference = cell.config.config.core.reference;
@@ -482,6 +478,15 @@ pub async fn run_demo(opts: crate::cell::CellOptions, out: &Path, progress: bool
     Ok(summary)
 }
 
+/// What estimated, in the summary's and the plot's words.
+fn estimator_words(e: &EstimatorChoice) -> String {
+    match e {
+        EstimatorChoice::Model(Some(d)) => format!("model {}", d.display()),
+        EstimatorChoice::Model(None) => "model (perception.model)".to_owned(),
+        EstimatorChoice::Truth(t) => truth_words(t),
+    }
+}
+
 fn truth_words(t: &crate::truth_estimator::TruthOptions) -> String {
     format!(
         "TRUTH STAND-IN (test only: true state + {:.0} ms, σ {:.1} mm / {:.2}°)",
@@ -526,7 +531,7 @@ pub fn run_virtual_demo(opts: crate::virtual_cell::VirtualOptions, out: &Path) -
         source,
     })?;
     let started = std::time::Instant::now();
-    let estimator = format!("{} · virtual time, seed {}", truth_words(&opts.truth), opts.seed);
+    let estimator = format!("{} · virtual time, seed {}", estimator_words(&opts.estimator), opts.seed);
     let mut cell = crate::virtual_cell::VirtualCell::new(opts)?;
     let scenario = cell.sim.config.scenario.clone();
     let reference = cell.config.config.core.reference;

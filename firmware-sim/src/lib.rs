@@ -4,11 +4,13 @@
 //! - [`cell`] — [`cell::SilCell`], the simulated cell and the real nodes in one process, with a
 //!   recorder.
 //! - [`demo`] — `plyfollow-sim demo`: a scenario, a summary, a plot.
+//! - [`faults`] — the fault matrix in virtual time (`plyfollow-sim faults`).
 //! - [`truth_estimator`] — the truth stand-in for perception (a test stand-in, not a model).
 //! - [`virtual_cell`] — [`virtual_cell::VirtualCell`], the same closed loop in virtual time,
 //!   deterministic (the nodes' state machines joined by a seeded transport).
 
 pub mod cell;
 pub mod demo;
+pub mod faults;
 pub mod truth_estimator;
 pub mod virtual_cell;

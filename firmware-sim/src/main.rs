@@ -7,6 +7,7 @@
 //! - `dataset`: a synthetic dataset (docs/design.md §8), resumable, on all cores.
 //! - `figure`: depth frames of the ply at rest and under each kind of deformation.
 //! - `scenarios`: the person scenarios available.
+//! - `faults`: the fault matrix in virtual time (the README's table).
 
 use std::path::PathBuf;
 use std::time::Duration;
@@ -49,6 +50,34 @@ enum Command {
     Figure(FigureArgs),
     /// List the scenarios.
     Scenarios(ScenariosArgs),
+    /// The fault matrix in virtual time: every fault injected while the person moves, each
+    /// checked against its bound on every seed; prints the table (Markdown).
+    Faults(FaultsArgs),
+}
+
+#[derive(clap::Args)]
+struct FaultsArgs {
+    /// The SIL configuration.
+    #[arg(long, default_value = "config/sim.toml")]
+    config: PathBuf,
+    /// The model folder for the perception cases (overrides perception.model).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Seeds per case.
+    #[arg(long, default_value_t = 3)]
+    seeds: u64,
+    /// The first seed (the others follow it).
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Only the cases whose name contains this.
+    #[arg(long)]
+    case: Option<String>,
+    /// Worker threads (one case and seed each at a time).
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
 }
 
 #[derive(clap::Args)]
@@ -200,7 +229,63 @@ fn run(cli: Cli) -> Result<()> {
         Command::Dataset(a) => generate_dataset(a),
         Command::Figure(a) => render_figure(a),
         Command::Scenarios(a) => list_scenarios(a),
+        Command::Faults(a) => fault_matrix(a),
     }
+}
+
+fn fault_matrix(args: FaultsArgs) -> Result<()> {
+    use plyfollow_sim::faults;
+    let FaultsArgs {
+        config,
+        model,
+        seeds,
+        seed,
+        case,
+        threads,
+        quiet,
+    } = args;
+    if seeds == 0 || threads == 0 {
+        bail!("--seeds {seeds} and --threads {threads}: must be at least 1");
+    }
+    let cases: Vec<_> = faults::cases()
+        .into_iter()
+        .filter(|c| case.as_deref().is_none_or(|n| c.name.contains(n)))
+        .collect();
+    if cases.is_empty() {
+        let names: Vec<_> = faults::cases().iter().map(|c| c.name).collect();
+        bail!(
+            "--case {:?}: no case matches; the cases: {}",
+            case.unwrap_or_default(),
+            names.join(", ")
+        );
+    }
+    let options = faults::MatrixOptions { config, model };
+    let bar = if quiet {
+        indicatif::ProgressBar::hidden()
+    } else {
+        indicatif::ProgressBar::new(cases.len() as u64 * seeds)
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} case × seed · {elapsed} · eta {eta}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let outcomes = faults::run_matrix(&cases, seed..seed + seeds, &options, threads, || bar.inc(1))?;
+    bar.finish_and_clear();
+    print!("{}", faults::markdown(&cases, &outcomes, seeds as usize));
+    let failed: Vec<_> = outcomes.iter().filter(|o| !o.problems.is_empty()).collect();
+    for o in &failed {
+        eprintln!(
+            "plyfollow-sim faults: {:?}, seed {}: {}; replay: {}",
+            o.case,
+            o.seed,
+            o.problems.join("; "),
+            faults::replay_hint(o)
+        );
+    }
+    if !failed.is_empty() {
+        bail!("{} of {} runs violated their requirements (above)", failed.len(), outcomes.len());
+    }
+    Ok(())
 }
 
 fn serve_cell(args: ServeArgs) -> Result<()> {
@@ -271,12 +356,9 @@ fn run_demo(args: DemoArgs) -> Result<()> {
         }),
     };
     if virtual_time {
-        let EstimatorChoice::Truth(truth) = estimator else {
-            bail!("--virtual-time runs the truth stand-in only: add --estimator truth");
-        };
         let opts = VirtualOptions {
             scenario: Some(scenario),
-            truth,
+            estimator,
             ..VirtualOptions::new(config, seed)
         };
         demo::run_virtual_demo(opts, &out)?;

@@ -1,15 +1,20 @@
 //! [`VirtualCell`]: the closed loop in virtual time, deterministic. The simulated world and its
-//! emulated controller, the UR bridge's link, the control loop and the truth stand-in are the
-//! same state machines the real processes run, here driven by one virtual clock and joined by a
-//! seeded transport instead of Zenoh and Modbus TCP (as quinn's `Pair` joins two endpoints).
-//! Same seed, same run: every message, bit for bit.
+//! emulated controller, the UR bridge's link, the control loop and perception (the tract
+//! ensemble on rendered frames through the perception node's state machine, or the truth
+//! stand-in) are the same state machines the real processes run, here driven by one virtual
+//! clock and joined by a seeded transport instead of Zenoh and Modbus TCP (as quinn's `Pair`
+//! joins two endpoints). Same seed, same run: every message, bit for bit.
 //!
 //! What is exercised: the bridge's poll schedule, command blocks, guard, expiry, reconnects and
 //! sequence numbers against the emulated controller's registers (through the same register
-//! map as the Modbus server); the control loop's queues, stamps and status; the messages'
-//! JSON both ways; loss, duplication, latency and jitter (so reordering) of every Zenoh hop;
-//! the link faults of the world's fault schedule (latency, dropped and refused connections).
-//! What is not: the real schedulers, sockets and Zenoh's own behaviour, which the wall-clock
+//! map as the Modbus server); the control loop's queues, stamps and status; perception's
+//! one-frame slot, skip rules and status windows on the real frame bytes; the messages' JSON
+//! both ways; loss, duplication, latency and jitter (so reordering) of every Zenoh hop; the
+//! link faults of the world's fault schedule (latency, dropped and refused connections); the
+//! faults of [`CellFault`] (the camera's frames, the model's output, nodes that die, clocks
+//! that step, a second publisher of commands).
+//! What is not: the real schedulers, sockets and Zenoh's own behaviour, and the time inference
+//! really takes (perception's time per frame is [`ModelTiming`]'s), which the wall-clock
 //! [`SilCell`](crate::cell::SilCell) tests keep covering.
 
 use std::collections::BTreeMap;
@@ -17,10 +22,14 @@ use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use plyfollow_core::Instant;
+use plyfollow_core::{Deformation, Instant};
 use plyfollow_io::config::{Config, Loaded};
 use plyfollow_io::control::Receipt;
-use plyfollow_io::msg::control::SessionId;
+use plyfollow_io::estimator::{EnsembleEstimate, Estimator, EstimatorError};
+use plyfollow_io::msg::control::{CommandMode, SessionId};
+use plyfollow_io::msg::depth::DepthPixels;
+use plyfollow_io::msg::estimate::PerceptionStatus;
+use plyfollow_io::perception::{Model, Perception};
 use plyfollow_io::ur::link::{Answer, Event, Link, Request};
 use plyfollow_io::ur::regs;
 use plyfollow_io::ur::request::{RequestError, RequestFailure};
@@ -32,7 +41,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use thiserror::Error;
 
-use crate::cell::{CellError, CellSpec, Prepared, Record, Topic};
+use crate::cell::{CellError, CellSpec, EstimatorChoice, Prepared, Record, Topic};
 use crate::truth_estimator::{TruthError, TruthModel, TruthOptions};
 
 /// UNIX µs of virtual time 0: a fixed date, so stamps are the same in every run.
@@ -89,6 +98,74 @@ impl Default for ModbusOptions {
     }
 }
 
+/// The time the perception node takes per frame in virtual time (the real computation runs,
+/// but the virtual clock does not see how long it took: that would make runs differ).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ModelTiming {
+    /// Decoding and preprocessing.
+    pub preprocess: Duration,
+    /// The ensemble.
+    pub inference: Duration,
+}
+
+impl Default for ModelTiming {
+    /// About what the release node takes for the shipped ensemble on the development machine
+    /// (BENCHMARKS.md, "Perception"): 1 ms to preprocess, 3 ms for the three members.
+    fn default() -> Self {
+        ModelTiming {
+            preprocess: Duration::from_millis(1),
+            inference: Duration::from_millis(3),
+        }
+    }
+}
+
+/// A fault the virtual cell injects besides the world's own ([`plyfollow_world::ur::Fault`]):
+/// what happens to the camera's frames, the model's output, the nodes and their clocks.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum CellFault {
+    /// The camera publishes nothing (a stalled driver).
+    CameraStall,
+    /// Each frame's bytes are replaced by random bytes of the same length.
+    GarbageFrames,
+    /// Each frame is cut to half its bytes.
+    TruncatedFrames,
+    /// Each frame is a valid frame of half the width (another camera mode).
+    WrongSizeFrames,
+    /// The model's estimate is NaN (model path only).
+    ModelNan,
+    /// The model's estimate is offset by this much (model path only).
+    ModelOffset(Deformation),
+    /// The members disagree: each is moved apart on y by this many metres from the mean
+    /// (model path only).
+    ModelDisagree(f64),
+    /// The perception node is gone: it receives and publishes nothing.
+    PerceptionDead,
+    /// The control node is gone: no commands, and its liveliness claim ends.
+    ControlDead,
+    /// The camera's stamps are off by this many µs (a clock step: positive forward).
+    CameraClockStep(i64),
+    /// The bridge's stamps (`robot/state`) are off by this many µs.
+    BridgeClockStep(i64),
+    /// A second participant publishes follow commands (its own session, sequence and fresh
+    /// stamps) on `control/command` every control period.
+    SecondPublisher,
+}
+
+impl CellFault {
+    /// Whether the fault needs frames through the perception node (not the truth stand-in).
+    pub fn needs_model(self) -> bool {
+        matches!(
+            self,
+            CellFault::GarbageFrames
+                | CellFault::TruncatedFrames
+                | CellFault::WrongSizeFrames
+                | CellFault::ModelNan
+                | CellFault::ModelOffset(_)
+                | CellFault::ModelDisagree(_)
+        )
+    }
+}
+
 /// How to build a virtual cell.
 #[derive(Debug, Clone)]
 pub struct VirtualOptions {
@@ -98,8 +175,11 @@ pub struct VirtualOptions {
     pub scenario: Option<String>,
     /// The seed of the transport and of the stand-in's noise (the world keeps `sim.seed`).
     pub seed: u64,
-    /// The truth stand-in (its own seed is replaced by `seed`).
-    pub truth: TruthOptions,
+    /// What estimates: the model (rendered frames through the perception node's machine) or the
+    /// truth stand-in (its own seed is replaced by `seed`).
+    pub estimator: EstimatorChoice,
+    /// The perception node's time per frame (model only).
+    pub timing: ModelTiming,
     /// Every Zenoh hop.
     pub net: NetOptions,
     /// The Modbus link.
@@ -115,7 +195,8 @@ impl VirtualOptions {
             config: config.into(),
             scenario: None,
             seed,
-            truth: TruthOptions::default(),
+            estimator: EstimatorChoice::Truth(TruthOptions::default()),
+            timing: ModelTiming::default(),
             net: NetOptions::default(),
             modbus: ModbusOptions::default(),
             edit: None,
@@ -147,6 +228,15 @@ pub enum VirtualError {
     /// A message could not be encoded (a bug).
     #[error("encoding a message")]
     Encode(#[from] serde_json::Error),
+    /// A depth frame could not be encoded (a bug).
+    #[error("encoding a depth frame")]
+    Frame(#[from] plyfollow_io::msg::depth::FrameError),
+    /// The model could not be loaded, or perception refused its options.
+    #[error("perception")]
+    Perception(#[source] Box<dyn std::error::Error + Send + Sync>),
+    /// A fault that needs the model path was asked of a cell with the truth stand-in.
+    #[error("{0:?} needs the model path (frames through the perception node), not the truth stand-in")]
+    NeedsModel(CellFault),
 }
 
 /// Who receives a sample.
@@ -165,6 +255,8 @@ enum Payload {
     Claim(SessionId, bool),
     /// The stand-in's estimate, due for publication after its delay.
     Publish(Topic, Vec<u8>),
+    /// The perception node finished its frame: the estimate to publish, if any.
+    Perceived(Option<Estimate>),
 }
 
 #[derive(Debug, Clone)]
@@ -177,6 +269,8 @@ struct Delivery {
 #[derive(Debug)]
 struct InFlight {
     request: Request,
+    /// When the bridge sent it.
+    sent_us: u64,
     /// When the controller acts on it (`None` once it has).
     server_at: Option<u64>,
     answer_at: u64,
@@ -201,10 +295,10 @@ pub struct VirtualCell {
     world: SimWorld,
     ur: Arc<Mutex<UrSim>>,
     link_faults: Arc<LinkFaults>,
+    session: SessionId,
     control: ControlLoop,
     ports: LoopPorts,
     link: Link,
-    truth: TruthModel,
     rng: ChaCha8Rng,
     now_us: u64,
     next_tick_us: u64,
@@ -222,6 +316,71 @@ pub struct VirtualCell {
     trace: Vec<(f64, [f64; 6])>,
     /// The bridge was killed: it sends and receives nothing any more.
     bridge_dead: bool,
+    perceiver: Perceiver,
+    /// Active [`CellFault`]s.
+    faults: Vec<CellFault>,
+    /// The second publisher's next sequence number.
+    intruder_seq: u64,
+    /// Control node restarts so far.
+    restarts: u64,
+    /// Every twist block the bridge wrote and the controller took: (virtual s the bridge sent
+    /// it, mode, twist).
+    written: Vec<(f64, u16, [f64; 6])>,
+}
+
+/// What estimates in the cell.
+enum Perceiver {
+    Truth(Box<TruthModel>),
+    Model(Box<ModelNode>),
+}
+
+/// The perception node: its machine, the model, and the one-frame slot of its shell.
+struct ModelNode {
+    machine: Perception,
+    model: FaultyModel,
+    timing: ModelTiming,
+    /// The frame parked while the node is busy.
+    slot: Option<Vec<u8>>,
+    received: u64,
+    dropped: u64,
+    busy: bool,
+    statuses: Vec<PerceptionStatus>,
+}
+
+/// The ensemble, run serially (the members' threads would only cost here), with its time
+/// replaced by the modelled one and the cell's model faults applied to its output.
+struct FaultyModel {
+    estimator: Estimator,
+    inference_us: u64,
+    fault: Option<CellFault>,
+}
+
+impl Model for FaultyModel {
+    fn estimate(&mut self, input: &[f32]) -> Result<EnsembleEstimate, EstimatorError> {
+        let mut e = self.estimator.estimate_serial(input)?;
+        e.inference_us = self.inference_us;
+        match self.fault {
+            Some(CellFault::ModelNan) => e.value.x = f64::NAN,
+            Some(CellFault::ModelOffset(d)) => {
+                let add = |v: Deformation| Deformation::from_array(core::array::from_fn(|i| v.to_array()[i] + d.to_array()[i]));
+                e.value = add(e.value);
+                for m in &mut e.members {
+                    *m = add(*m);
+                }
+            }
+            Some(CellFault::ModelDisagree(apart)) => {
+                let n = e.members.len() as f64;
+                for (i, m) in e.members.iter_mut().enumerate() {
+                    m.y += apart * (i as f64 - (n - 1.0) / 2.0);
+                }
+                let ys: Vec<f64> = e.members.iter().map(|m| m.y).collect();
+                let mean = ys.iter().sum::<f64>() / n;
+                e.spread.y = (ys.iter().map(|y| (y - mean).powi(2)).sum::<f64>() / n).sqrt();
+            }
+            _ => {}
+        }
+        Ok(e)
+    }
 }
 
 fn instant(t_us: u64) -> Instant {
@@ -247,7 +406,7 @@ impl VirtualCell {
             config: &options.config,
             scenario: options.scenario.as_deref(),
             cell: None,
-            render: false,
+            render: matches!(options.estimator, EstimatorChoice::Model(_)),
             edit: options.edit,
         };
         let Prepared {
@@ -266,10 +425,40 @@ impl VirtualCell {
         let bridge_options = loaded.bridge_options();
         let request_timeout_us = bridge_options.request_timeout.as_micros() as u64;
         let link = Link::new(bridge_options, instant(0)).map_err(|(what, why)| VirtualError::Bridge(what, why))?;
-        let truth = TruthModel::new(TruthOptions {
-            seed: options.seed,
-            ..options.truth
-        })?;
+        let perceiver = match &options.estimator {
+            EstimatorChoice::Truth(t) => Perceiver::Truth(Box::new(TruthModel::new(TruthOptions { seed: options.seed, ..*t })?)),
+            EstimatorChoice::Model(dir) => {
+                let dir = dir.clone().unwrap_or_else(|| loaded.model_dir.clone());
+                let perception_err = |e: Box<dyn std::error::Error + Send + Sync>| VirtualError::Perception(e);
+                let estimator = Estimator::load_dir(&dir).map_err(|e| perception_err(Box::new(e)))?;
+                let card = estimator
+                    .card()
+                    .cloned()
+                    .ok_or_else(|| perception_err(format!("{}: the model has no card", dir.display()).into()))?;
+                let machine = Perception::new(
+                    loaded.perception_options(card.preprocess.clone()),
+                    card.name.clone(),
+                    estimator.members(),
+                    estimator.input_shape(),
+                    instant(0),
+                )
+                .map_err(|e| perception_err(Box::new(e)))?;
+                Perceiver::Model(Box::new(ModelNode {
+                    machine,
+                    model: FaultyModel {
+                        estimator,
+                        inference_us: options.timing.inference.as_micros() as u64,
+                        fault: None,
+                    },
+                    timing: options.timing,
+                    slot: None,
+                    received: 0,
+                    dropped: 0,
+                    busy: false,
+                    statuses: Vec::new(),
+                }))
+            }
+        };
         let period_us = loaded.config.core.control_period_us.micros;
         let record = Record {
             t0_us: EPOCH_US,
@@ -284,10 +473,11 @@ impl VirtualCell {
             world,
             ur,
             link_faults,
+            session,
             control,
             ports,
             link,
-            truth,
+            perceiver,
             now_us: 0,
             next_tick_us: period_us,
             period_us,
@@ -300,6 +490,10 @@ impl VirtualCell {
             commands_produced: 0,
             trace: Vec::new(),
             bridge_dead: false,
+            faults: Vec::new(),
+            intruder_seq: 0,
+            restarts: 0,
+            written: Vec::new(),
             options,
         };
         // The control node's liveliness claim reaches the bridge like any sample.
@@ -426,6 +620,15 @@ impl VirtualCell {
         EPOCH_US + self.now_us
     }
 
+    /// The bridge's wall clock (stepped by [`CellFault::BridgeClockStep`]).
+    fn bridge_wall_us(&self) -> u64 {
+        let step = self.faults.iter().find_map(|f| match f {
+            CellFault::BridgeClockStep(d) => Some(*d),
+            _ => None,
+        });
+        step.map_or(self.wall_us(), |d| self.wall_us().saturating_add_signed(d))
+    }
+
     fn delay_us(&mut self, net: NetOptions) -> u64 {
         let jitter = net.jitter.as_micros() as u64;
         let j = if jitter > 0 { self.rng.random_range(0..=jitter) } else { 0 };
@@ -466,10 +669,11 @@ impl VirtualCell {
         let now = self.wall_us();
         self.record.observe(topic, &bytes, now);
         let to = match topic {
-            Topic::Truth => Some(Node::Perception),
+            Topic::Truth if matches!(self.perceiver, Perceiver::Truth(_)) => Some(Node::Perception),
+            Topic::Depth => Some(Node::Perception),
             Topic::Estimate | Topic::RobotState => Some(Node::Control),
             Topic::Command => Some(Node::Bridge),
-            Topic::Status => None,
+            Topic::Truth | Topic::Status => None,
         };
         if let Some(to) = to {
             self.send(to, Payload::Sample(topic, bytes));
@@ -524,9 +728,7 @@ impl VirtualCell {
             let twist = self.ur.lock().unwrap_or_else(|p| p.into_inner()).tcp_twist();
             self.trace.push((self.world.now_us() as f64 * 1e-6, twist));
             while let Some(c) = self.world.poll_frame() {
-                // Published when due; a frame's truth is what perception's stand-in sees.
-                let bytes = serde_json::to_vec(&c.truth)?;
-                self.publish(Topic::Truth, bytes);
+                self.camera(c)?;
             }
         }
         self.serve_modbus();
@@ -535,7 +737,7 @@ impl VirtualCell {
                 break;
             }
             let d = entry.remove();
-            if self.bridge_dead && d.to == Node::Bridge {
+            if (self.bridge_dead && d.to == Node::Bridge) || (d.to == Node::Perception && self.has(|f| f == CellFault::PerceptionDead)) {
                 continue;
             }
             self.deliver(d)?;
@@ -545,13 +747,213 @@ impl VirtualCell {
             self.next_tick_us += self.period_us;
         }
         self.drive_link()?;
+        if !self.has(|f| f == CellFault::PerceptionDead)
+            && let Perceiver::Model(n) = &mut self.perceiver
+            && instant(now) >= n.machine.status_due()
+        {
+            let status = n.machine.status(instant(now), EPOCH_US + now);
+            n.statuses.push(status);
+        }
+        Ok(())
+    }
+
+    /// A frame leaves the camera (when due): its truth for the recorder and the stand-in, its
+    /// bytes for the perception node, each through the camera's faults.
+    fn camera(&mut self, c: plyfollow_world::world::Captured) -> Result<(), VirtualError> {
+        let step = self.faults.iter().find_map(|f| match f {
+            CellFault::CameraClockStep(d) => Some(*d),
+            _ => None,
+        });
+        let stalled = self.has(|f| f == CellFault::CameraStall);
+        let restamp = |us: u64| step.map_or(us, |d| us.saturating_add_signed(d));
+        let bytes = serde_json::to_vec(&c.truth)?;
+        if matches!(self.perceiver, Perceiver::Truth(_)) {
+            // The recorder sees the truth as it is; the stand-in sees it as the camera does.
+            self.record.observe(Topic::Truth, &bytes, self.wall_us());
+            if !stalled {
+                let mut seen = c.truth.clone();
+                seen.stamp_us = restamp(seen.stamp_us);
+                let bytes = serde_json::to_vec(&seen)?;
+                self.send(Node::Perception, Payload::Sample(Topic::Truth, bytes));
+            }
+            return Ok(());
+        }
+        self.publish(Topic::Truth, bytes);
+        if stalled || !c.rendered {
+            return Ok(());
+        }
+        let mut frame = c.frame;
+        frame.stamp_us = restamp(frame.stamp_us);
+        if self.has(|f| f == CellFault::WrongSizeFrames) {
+            let (w, h) = (frame.width as usize, frame.height as usize);
+            let half = |p: &[u16]| -> Vec<u16> { (0..h).flat_map(|r| p[r * w..r * w + w / 2].iter().copied()).collect() };
+            if let DepthPixels::Millimetres(p) = &frame.pixels {
+                frame.pixels = DepthPixels::Millimetres(half(p));
+                frame.width /= 2;
+            }
+        }
+        let mut bytes = frame.encode()?;
+        if self.has(|f| f == CellFault::GarbageFrames) {
+            self.rng.fill(&mut bytes[..]);
+        }
+        if self.has(|f| f == CellFault::TruncatedFrames) {
+            bytes.truncate(bytes.len() / 2);
+        }
+        self.publish(Topic::Depth, bytes);
+        Ok(())
+    }
+
+    fn has(&self, pred: impl Fn(CellFault) -> bool) -> bool {
+        self.faults.iter().any(|&f| pred(f))
+    }
+
+    /// Starts a [`CellFault`] now; it lasts until [`VirtualCell::clear`].
+    pub fn start(&mut self, fault: CellFault) -> Result<(), VirtualError> {
+        let Perceiver::Model(node) = &mut self.perceiver else {
+            if fault.needs_model() {
+                return Err(VirtualError::NeedsModel(fault));
+            }
+            return self.started(fault);
+        };
+        match fault {
+            CellFault::ModelNan | CellFault::ModelOffset(_) | CellFault::ModelDisagree(_) => node.model.fault = Some(fault),
+            CellFault::PerceptionDead => {
+                node.slot = None;
+            }
+            _ => {}
+        }
+        self.started(fault)
+    }
+
+    fn started(&mut self, fault: CellFault) -> Result<(), VirtualError> {
+        if fault == CellFault::ControlDead {
+            self.ports.set_muted(true);
+            // Its liveliness token ends with it: the bridge hears of it after a hop.
+            self.send(Node::Bridge, Payload::Claim(self.session, false));
+        }
+        self.faults.push(fault);
+        Ok(())
+    }
+
+    /// Ends a [`CellFault`]: a dead node runs again (the control node with its claim back).
+    pub fn clear(&mut self, fault: CellFault) {
+        self.faults.retain(|&f| f != fault);
+        if let Perceiver::Model(node) = &mut self.perceiver
+            && node.model.fault == Some(fault)
+        {
+            node.model.fault = None;
+        }
+        if fault == CellFault::ControlDead {
+            // A restarted control node: a new process, a new session, Disabled.
+            self.restarts += 1;
+            let session = SessionId(self.session.0 ^ (u128::from(self.restarts) << 64));
+            let mut options = self.config.control_options();
+            options.session = session;
+            let wall_offset = EPOCH_US as i64 - INSTANT_ORIGIN_US as i64;
+            match ControlLoop::new_at(self.config.config.core, &options, instant(self.now_us), wall_offset) {
+                Ok((control, ports)) => {
+                    (self.control, self.ports) = (control, ports);
+                    self.session = session;
+                    self.send(Node::Bridge, Payload::Claim(session, true));
+                }
+                // The parameters were accepted at the start: not reached.
+                Err(e) => tracing::error!("restarting the control loop: {e}"),
+            }
+        }
+    }
+
+    /// Starts a new bridge after [`VirtualCell::kill_bridge`] (a restarted process: a new link,
+    /// which connects and writes mode 0 first; it hears of the control claim as a new
+    /// subscriber does).
+    pub fn restart_bridge(&mut self) -> Result<(), VirtualError> {
+        self.link = Link::new(self.config.bridge_options(), instant(self.now_us)).map_err(|(what, why)| VirtualError::Bridge(what, why))?;
+        self.bridge_dead = false;
+        self.flight = None;
+        self.connection = None;
+        self.send(Node::Bridge, Payload::Claim(self.session, true));
+        Ok(())
+    }
+
+    /// The perception node's statuses so far (model path; empty with the stand-in).
+    pub fn perception_statuses(&self) -> &[PerceptionStatus] {
+        match &self.perceiver {
+            Perceiver::Model(n) => &n.statuses,
+            Perceiver::Truth(_) => &[],
+        }
+    }
+
+    /// The perception node's counters (model path).
+    pub fn perception_counters(&self) -> Option<plyfollow_io::msg::estimate::PerceptionCounters> {
+        match &self.perceiver {
+            Perceiver::Model(n) => Some(n.machine.counters()),
+            Perceiver::Truth(_) => None,
+        }
+    }
+
+    /// Every command block the controller took: (virtual s when the bridge sent it, mode, base
+    /// twist in m/s and rad/s as the registers carry it).
+    pub fn written(&self) -> &[(f64, u16, [f64; 6])] {
+        &self.written
+    }
+
+    /// A depth frame reached the perception node: it starts on it, or parks it (replacing,
+    /// and so dropping, the one parked) while busy.
+    fn perceive(&mut self, bytes: Vec<u8>) {
+        let now = self.now_us;
+        let Perceiver::Model(n) = &mut self.perceiver else { return };
+        n.received += 1;
+        if n.busy {
+            if n.slot.replace(bytes).is_some() {
+                n.dropped += 1;
+            }
+            return;
+        }
+        n.machine.arrived(n.received, n.dropped);
+        let pre = n.timing.preprocess.as_micros() as u64;
+        let mut calls = 0u64;
+        let clock = || {
+            calls += 1;
+            instant(now + if calls > 1 { pre } else { 0 })
+        };
+        let (done, est) = match n.machine.frame(&bytes, &mut n.model, clock) {
+            Ok(est) => (now + pre + n.timing.inference.as_micros() as u64, Some(est)),
+            // A skipped frame took its decoding (and perhaps its preprocessing) time.
+            Err(_) => (now + pre, None),
+        };
+        n.busy = true;
+        self.enqueue(
+            done,
+            Delivery {
+                to: Node::Perception,
+                payload: Payload::Perceived(est),
+            },
+        );
+    }
+
+    fn perceived(&mut self, est: Option<Estimate>) -> Result<(), VirtualError> {
+        if let Some(est) = est {
+            let bytes = serde_json::to_vec(&est)?;
+            self.publish(Topic::Estimate, bytes);
+            let wall = self.wall_us();
+            if let Perceiver::Model(n) = &mut self.perceiver {
+                n.machine.published(&est, wall);
+            }
+        }
+        let Perceiver::Model(n) = &mut self.perceiver else { return Ok(()) };
+        n.busy = false;
+        if let Some(next) = n.slot.take() {
+            self.perceive(next);
+        }
         Ok(())
     }
 
     fn deliver(&mut self, d: Delivery) -> Result<(), VirtualError> {
         let (at, wall) = (instant(self.now_us), self.wall_us());
+        let bridge_wall = self.bridge_wall_us();
         match (d.to, d.payload) {
             (_, Payload::Publish(topic, bytes)) => self.publish(topic, bytes),
+            (Node::Perception, Payload::Sample(Topic::Depth, bytes)) => self.perceive(bytes),
+            (Node::Perception, Payload::Perceived(est)) => self.perceived(est)?,
             (Node::Control, Payload::Operator(cmd)) => {
                 self.ports.push_operator(at, cmd.into());
             }
@@ -572,13 +974,13 @@ impl VirtualCell {
                     Ok(c) => Event::Command(c),
                     Err(e) => Event::Malformed(e.to_string()),
                 };
-                self.link.handle_events(at, wall, [ev]);
+                self.link.handle_events(at, bridge_wall, [ev]);
             }
-            (Node::Bridge, Payload::Claim(id, alive)) => self.link.handle_events(at, wall, [Event::Claim(id, alive)]),
+            (Node::Bridge, Payload::Claim(id, alive)) => self.link.handle_events(at, bridge_wall, [Event::Claim(id, alive)]),
             (Node::Perception, Payload::Sample(Topic::Truth, bytes)) => {
-                if let Ok(truth) = serde_json::from_slice::<SimTruth>(&bytes) {
-                    let est = self.truth.estimate(&truth);
-                    let delay = self.truth.options().delay.as_micros() as u64;
+                if let (Ok(truth), Perceiver::Truth(model)) = (serde_json::from_slice::<SimTruth>(&bytes), &mut self.perceiver) {
+                    let est = model.estimate(&truth);
+                    let delay = model.options().delay.as_micros() as u64;
                     let bytes = serde_json::to_vec(&est)?;
                     let due = self.now_us + delay;
                     self.enqueue(
@@ -598,6 +1000,22 @@ impl VirtualCell {
 
     fn tick(&mut self) -> Result<(), VirtualError> {
         let now = self.next_tick_us;
+        if self.has(|f| f == CellFault::SecondPublisher) {
+            // A plausible command (small, fresh, within every limit): only its session is wrong.
+            self.intruder_seq += 1;
+            let cmd = TwistCommand {
+                session: SessionId(0x1bad_5e55),
+                seq: self.intruder_seq,
+                stamp_us: self.wall_us(),
+                valid_for_us: 50_000,
+                mode: CommandMode::Follow,
+                twist: [0.0, 0.02, 0.0, 0.0, 0.0, 0.0],
+                acceleration: 0.5,
+                angular_acceleration: 0.5,
+            };
+            let bytes = serde_json::to_vec(&cmd)?;
+            self.publish(Topic::Command, bytes);
+        }
         self.control.run_once(instant(now));
         while let Some(cmd) = self.ports.pop_command() {
             self.commands_produced += 1;
@@ -627,11 +1045,21 @@ impl VirtualCell {
                 let mut ur = self.ur.lock().unwrap_or_else(|p| p.into_inner());
                 f.result = match f.request {
                     Request::Read { first, count } => Some(ur.read_registers(first, count).map_err(RequestFailure::Exception)),
-                    Request::WriteBlock(words) => Some(
-                        ur.write_registers(regs::SEQ_START, &words)
-                            .map(|()| Vec::new())
-                            .map_err(RequestFailure::Exception),
-                    ),
+                    Request::WriteBlock(words) => {
+                        let written = ur.write_registers(regs::SEQ_START, &words);
+                        if written.is_ok() {
+                            let twist: [f64; 6] = core::array::from_fn(|i| {
+                                let raw = f64::from(plyfollow_io::ur::codec::decode_signed(words[2 + i]));
+                                if i < 3 {
+                                    raw / plyfollow_io::ur::codec::LINEAR_VELOCITY_SCALE
+                                } else {
+                                    raw / plyfollow_io::ur::codec::ANGULAR_VELOCITY_SCALE
+                                }
+                            });
+                            self.written.push((f.sent_us as f64 * 1e-6, words[1], twist));
+                        }
+                        Some(written.map(|()| Vec::new()).map_err(RequestFailure::Exception))
+                    }
                     Request::Connect | Request::Disconnect => None,
                 };
             }
@@ -640,7 +1068,7 @@ impl VirtualCell {
             return;
         }
         let Some(f) = self.flight.take() else { return };
-        let (at, wall) = (instant(now), self.wall_us());
+        let (at, wall) = (instant(now), self.bridge_wall_us());
         let fail = |cause: RequestFailure| Answer::Failed(RequestError::new(f.request.describe(), cause));
         let io = |kind: std::io::ErrorKind, why: &str| RequestFailure::Io(std::io::Error::new(kind, why.to_owned()));
         let timeout = Duration::from_micros(self.request_timeout_us);
@@ -681,7 +1109,7 @@ impl VirtualCell {
         if self.bridge_dead {
             return Ok(());
         }
-        let (at, wall) = (instant(self.now_us), self.wall_us());
+        let (at, wall) = (instant(self.now_us), self.bridge_wall_us());
         while self.flight.is_none() {
             let Some(request) = self.link.poll_request(at, wall) else { break };
             match request {
@@ -702,6 +1130,7 @@ impl VirtualCell {
                     let answer_at = self.now_us + if timed_out { self.request_timeout_us } else { rtt };
                     self.flight = Some(InFlight {
                         request,
+                        sent_us: self.now_us,
                         server_at: (request != Request::Connect).then_some(self.now_us + rtt / 2),
                         answer_at,
                         result: None,

@@ -55,6 +55,7 @@ async fn main() {
             emergency_stop: false,
             follower_status: 1,
             heartbeat_echo: 0,
+            follower_stalled: false,
             poll_us: 400,
             last_error: None,
             guard: Default::default(),

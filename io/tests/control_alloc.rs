@@ -28,6 +28,7 @@ fn robot(at: Instant) -> RobotState {
         protective_stop: false,
         emergency_stop: false,
         safety_mode: plyfollow_core::SafetyMode::Normal,
+        follower_taking: true,
         executing: true,
     }
 }

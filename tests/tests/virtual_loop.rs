@@ -272,3 +272,35 @@ fn the_robot_follows_each_motion_through_a_lossy_jittery_network_in_virtual_time
     assert_eq!(last.reason, plyfollow_io::ur::Refusal::Stale, "{last:?}");
     assert_eq!(k.commands_expired, 0, "{k:?}");
 }
+
+/// The fault matrix (`plyfollow-sim faults`, the README's table), every case on two seeds:
+/// each stop within its bound, within the acceleration limits on the way, its reason reported,
+/// and the documented recovery back to following.
+#[test]
+fn every_fault_of_the_matrix_stops_the_robot_within_its_bound_and_recovers_in_virtual_time() {
+    use plyfollow_sim::faults::{self, MatrixOptions};
+    let cases = faults::cases();
+    let first = seed(1);
+    let options = MatrixOptions {
+        config: shipped_config(),
+        model: None,
+    };
+    let outcomes =
+        faults::run_matrix(&cases, first..first + 2, &options, 2, || {}).unwrap_or_else(|e| panic!("{}", plyfollow_io::error_report(&e)));
+    eprintln!("{}", faults::markdown(&cases, &outcomes, 2));
+    let failed: Vec<String> = outcomes
+        .iter()
+        .filter(|o| !o.problems.is_empty())
+        .map(|o| {
+            format!(
+                "{}, seed {}: {}; replay: {}",
+                o.case,
+                o.seed,
+                o.problems.join("; "),
+                faults::replay_hint(o)
+            )
+        })
+        .collect();
+    assert!(failed.is_empty(), "{}", failed.join("\n"));
+    assert_eq!(outcomes.len(), 2 * cases.len());
+}

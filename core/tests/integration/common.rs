@@ -29,6 +29,7 @@ pub fn robot_state(measured: Instant, flange: &Isometry3<f64>) -> RobotState {
         protective_stop: false,
         emergency_stop: false,
         safety_mode: plyfollow_core::SafetyMode::Normal,
+        follower_taking: true,
         executing: true,
     }
 }

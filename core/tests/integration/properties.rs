@@ -39,6 +39,8 @@ enum Input {
         /// Register 266's value (1 normal, 2 reduced, anything else a stop).
         safety_mode: u16,
         /// The robot executes the commands.
+        /// The follower takes the blocks.
+        follower_taking: bool,
         executing: bool,
     },
     Operator(Operator),
@@ -102,16 +104,18 @@ fn input() -> impl Strategy<Value = Input> {
         proptest::bool::weighted(0.01),
         proptest::bool::weighted(0.005),
         prop_oneof![200 => Just(1u16), 20 => Just(2u16), 1 => 0u16..=20, 1 => Just(5u16)],
+        proptest::bool::weighted(0.99),
         proptest::bool::weighted(0.97),
     )
         .prop_map(
-            |(age_us, pose, running, protective_stop, emergency_stop, safety_mode, executing)| Input::Robot {
+            |(age_us, pose, running, protective_stop, emergency_stop, safety_mode, follower_taking, executing)| Input::Robot {
                 age_us,
                 pose,
                 running,
                 protective_stop,
                 emergency_stop,
                 safety_mode,
+                follower_taking,
                 executing,
             },
         );
@@ -214,7 +218,7 @@ fn feed_robot(c: &mut Controller, robot: &mut Option<(Instant, bool)>, now: Inst
     if s.measured <= now && robot.is_none_or(|(t, _)| s.measured > t) {
         *robot = Some((
             s.measured,
-            s.emergency_stop || s.protective_stop || !s.running || !s.safety_mode.allows_motion() || !s.executing,
+            s.emergency_stop || s.protective_stop || !s.running || !s.safety_mode.allows_motion() || !s.follower_taking || !s.executing,
         ));
     }
     c.handle_robot_state(now, s);
@@ -260,6 +264,7 @@ fn check(p: &Params, inputs: &[Input]) -> Result<(Vec<TickOutput>, Vec<Event>, C
                 protective_stop,
                 emergency_stop,
                 safety_mode,
+                follower_taking,
                 executing,
             } => {
                 let s = RobotState {
@@ -272,6 +277,7 @@ fn check(p: &Params, inputs: &[Input]) -> Result<(Vec<TickOutput>, Vec<Event>, C
                     protective_stop: *protective_stop,
                     emergency_stop: *emergency_stop,
                     safety_mode: plyfollow_core::SafetyMode::from_code(*safety_mode),
+                    follower_taking: *follower_taking,
                     executing: *executing,
                 };
                 last_robot = Some(s);
@@ -437,6 +443,7 @@ fn moving_then_silent() -> impl Strategy<Value = (Params, Vec<Input>)> {
             protective_stop: false,
             emergency_stop: false,
             safety_mode: 1,
+            follower_taking: true,
             executing: true,
         };
         let mut v = vec![robot.clone(), Input::Operator(Operator::Enable)];

@@ -482,6 +482,7 @@ fn status_codes_are_unique() {
         FaultCause::EstimateTimeout,
         FaultCause::OperatorStop,
         FaultCause::NonFiniteCommand,
+        FaultCause::FollowerStalled,
     ];
     all.extend(faults.map(S::Fault));
     all.extend(

@@ -135,7 +135,8 @@ pub struct CameraSection {
     /// A point the optical axis passes through, in the flange frame, metres.
     pub target: [f64; 3],
     /// Render depth frames. Off: no frame is rendered or published on `camera/depth`, only the
-    /// truth on `sim/truth` at the camera's rate (for runs whose estimate is the truth stand-in).
+    /// truth on `sim/truth` at the camera's rate (for runs whose estimate is the truth stand-in),
+    /// and the ply is not simulated (nothing would see it).
     pub render: bool,
 }
 

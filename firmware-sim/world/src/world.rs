@@ -79,6 +79,28 @@ pub struct SimWorld {
     exposures: u64,
     seq: u64,
     pending: VecDeque<Captured>,
+    /// The person has given up the script (see [`SimWorld::relax_person`]).
+    relax: Option<Relax>,
+    /// The person's way back to the script (see [`SimWorld::resume_person`]).
+    resume: Option<Resume>,
+}
+
+/// The person's way back to the script after a [`Relax`]: their pose is `correction · script`,
+/// the correction going from `correction` at `t0_us` to none at `t1_us`.
+#[derive(Debug, Clone, Copy)]
+struct Resume {
+    correction: Isometry3<f64>,
+    t0_us: u64,
+    t1_us: u64,
+}
+
+/// The person's move to relax the ply: from `from` at `t0_us` to `to` at `t1_us`, then held.
+#[derive(Debug, Clone, Copy)]
+struct Relax {
+    from: Isometry3<f64>,
+    to: Isometry3<f64>,
+    t0_us: u64,
+    t1_us: u64,
 }
 
 impl SimWorld {
@@ -91,7 +113,9 @@ impl SimWorld {
         let r0 = ur.tcp_pose() * cfg.flange_to_r;
         let h0 = r0 * cfg.rest.to_pose();
         let mut ply = Ply::new(&cfg.material, &cfg.grasp, &cfg.config.ply.model, &r0, &h0)?;
-        ply.settle(&r0, &h0, INITIAL_SETTLE_S, cfg.config.dataset.settle_speed_m_s)?;
+        if cfg.config.camera.render {
+            ply.settle(&r0, &h0, INITIAL_SETTLE_S, cfg.config.dataset.settle_speed_m_s)?;
+        }
         let renderer = Renderer::new(cfg.intrinsics)?;
         let image = renderer.new_image();
         let floor = floor_mesh(cfg.config.world.floor_z_m, cfg.config.world.floor_reflectivity);
@@ -113,6 +137,8 @@ impl SimWorld {
             exposures: 0,
             seq: 0,
             pending: VecDeque::new(),
+            relax: None,
+            resume: None,
             cfg,
         })
     }
@@ -182,7 +208,51 @@ impl SimWorld {
 
     /// H's pose in W at virtual time `t_us`.
     pub fn human_grasp_at(&self, t_us: u64) -> Isometry3<f64> {
-        self.script.pose_at(t_us as f64 * 1e-6, &self.h0)
+        match self.relax {
+            Some(r) if t_us >= r.t0_us => {
+                let k = ((t_us - r.t0_us) as f64 / (r.t1_us - r.t0_us).max(1) as f64).min(1.0);
+                r.from.lerp_slerp(&r.to, k)
+            }
+            _ => {
+                let scripted = self.script.pose_at(t_us as f64 * 1e-6, &self.h0);
+                match self.resume {
+                    Some(r) if t_us < r.t1_us => {
+                        let k = (t_us.saturating_sub(r.t0_us) as f64 / (r.t1_us - r.t0_us).max(1) as f64).min(1.0);
+                        r.correction.lerp_slerp(&Isometry3::identity(), k) * scripted
+                    }
+                    _ => scripted,
+                }
+            }
+        }
+    }
+
+    /// The person takes up the scenario again after [`SimWorld::relax_person`]: from where they
+    /// are, they follow the script's motion and, over `over_s`, make up the way between them
+    /// and where the script has them (so a long run stays where the script keeps it).
+    pub fn resume_person(&mut self, over_s: f64) {
+        let now = self.now_us;
+        let here = self.human_grasp_at(now);
+        let scripted = self.script.pose_at(now as f64 * 1e-6, &self.h0);
+        self.relax = None;
+        self.resume = Some(Resume {
+            correction: here * scripted.inverse(),
+            t0_us: now,
+            t1_us: now + (over_s.max(0.0) * 1e6) as u64,
+        });
+    }
+
+    /// The person gives up the scenario (as one does when the robot stops): over `over_s` they
+    /// move their edge, along a straight line and a steady turn, to where the ply is at its
+    /// rest relative to the robot's grasp as it is now, and hold it there.
+    pub fn relax_person(&mut self, over_s: f64) -> Result<(), SimError> {
+        let to = self.robot_grasp()? * self.cfg.rest.to_pose();
+        self.relax = Some(Relax {
+            from: self.human_grasp_at(self.now_us),
+            to,
+            t0_us: self.now_us,
+            t1_us: self.now_us + (over_s.max(0.0) * 1e6) as u64,
+        });
+        Ok(())
     }
 
     /// The true deformation state now: the pose of H in R.
@@ -205,8 +275,12 @@ impl SimWorld {
             ur.tcp_pose()
         };
         let r_w = tcp * self.cfg.flange_to_r;
-        let h_w = self.script.pose_at(t_next as f64 * 1e-6, &self.h0);
-        self.ply.step(dt, &r_w, &h_w)?;
+        let h_w = self.human_grasp_at(t_next);
+        // Without rendering nothing observes the ply (the truth is the two grasps' poses): it
+        // is not simulated, which makes a long virtual-time run with the truth stand-in cheap.
+        if self.cfg.config.camera.render {
+            self.ply.step(dt, &r_w, &h_w)?;
+        }
         self.now_us = t_next;
         let next_exposure_us = (self.exposures as f64 * 1e6 / self.cfg.config.camera.rate_hz).round() as u64;
         if self.now_us >= next_exposure_us {

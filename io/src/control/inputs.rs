@@ -24,6 +24,7 @@ pub fn robot_state_input(msg: &RobotStateMsg, now_wall_us: u64, now: Instant) ->
         protective_stop: msg.protective_stop,
         emergency_stop: msg.emergency_stop,
         safety_mode: plyfollow_core::SafetyMode::from_code(msg.safety_mode),
+        follower_taking: !msg.follower_stalled,
         // The bridge's guard is not ramping the robot down on its own: while it is, the core's
         // command is held at zero and restarts from rest, from the guard's final mode-0 block.
         // (A follower watchdog stop is not counted: the guard's reference is still the last

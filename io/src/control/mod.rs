@@ -209,6 +209,7 @@ mod tests {
             emergency_stop: true,
             follower_status: 0,
             heartbeat_echo: 0,
+            follower_stalled: false,
             poll_us: 0,
             last_error: None,
             guard: Default::default(),

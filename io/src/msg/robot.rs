@@ -43,6 +43,10 @@ pub struct RobotState {
     pub follower_status: u16,
     /// The last command sequence number the follower consumed (140).
     pub heartbeat_echo: u16,
+    /// The follower has not taken a block the bridge wrote more than `ur.command_timeout_ms`
+    /// before this poll (140 did not reach its sequence): its program is not running, or the
+    /// registers do not reach it. The core faults on it.
+    pub follower_stalled: bool,
     /// How long the poll's reads took, µs.
     pub poll_us: u64,
     /// Why the link is down, when it is.

@@ -393,6 +393,27 @@ impl Guard {
         self.motion == Motion::Rest && self.pending.is_none()
     }
 
+    /// The follower has not taken the last blocks (the link saw it stall): whatever was written,
+    /// its watchdog has stopped the arm or its program is not running. The reference of rule 2
+    /// becomes rest, and the next block (due at once) is the mode-0 block; a command after it
+    /// starts from rest. Without this, a follower that takes blocks again would get the rest
+    /// of a ramp from a speed the arm no longer has, and move it again.
+    pub fn handle_follower_stalled(&mut self, now: Instant) {
+        self.pending = None;
+        if self.written.is_some() {
+            let due = Instant::from_micros(now.micros.saturating_sub(self.limits.step_us));
+            self.written = Some(Written { twist: [0; 6], at: due });
+            self.motion = Motion::Ramping;
+        }
+    }
+
+    /// At rest, the mode-0 block once more (it changes nothing the guard keeps: the robot is
+    /// commanded to rest either way), for a follower that may have lost the last ones; `None`
+    /// while not at rest.
+    pub fn rest_block(&self) -> Option<GuardBlock> {
+        self.at_rest().then(|| self.stop_block())
+    }
+
     /// A control claim appeared (`alive`) or went away at `now`. The holder's claim going away
     /// starts its grace (returns `true`); [`Guard::poll_block`] drops the holder and ramps the
     /// robot down when the grace runs out.

@@ -19,6 +19,14 @@
 //!   four reads — 140–141, the robot's modes and joint angles, the joint revolutions, the TCP
 //!   pose — then one `robot/state`. A failed request drops the link: the follower's watchdog
 //!   (register 138) stops the robot, `robot/state` says `reconnecting` with the reason.
+//! - **The follower takes the blocks**: each written block's sequence is kept until 140 reaches
+//!   it. One still not taken `command_timeout_ms` before a poll began (the follower's own
+//!   watchdog time: by then a running follower has stopped the arm) makes that `robot/state`
+//!   `follower_stalled`: the program is not running, or the registers do not reach it (they
+//!   froze). The core faults on it, so the arm does not resume on its own when the follower
+//!   takes blocks again; and the guard takes the arm as at rest (its next block is mode 0, a
+//!   command after it starts from rest). While stalled and at rest, the mode-0 block is written again every
+//!   `command_timeout_ms` (blocks lost on the way would otherwise keep it stalled for good).
 //! - **Commands** pass the [`Guard`]; the blocks it has due are written before the next poll
 //!   (a poll under way is finished first). Commands that queued while a request was in flight
 //!   are coalesced to the newest one.
@@ -97,6 +105,9 @@ pub enum Answer<'a> {
     /// The request failed (the connection is to be closed: the link asks for that next).
     Failed(RequestError),
 }
+
+/// Blocks kept while the follower has not taken them (at 125 Hz, about 2 s).
+const UNTAKEN_MAX: usize = 256;
 
 /// The reads of one poll, in order: 140–141 (last sequence, follower status), robot mode
 /// through the joint angles, the joint revolutions, the TCP pose.
@@ -189,6 +200,11 @@ pub struct Link {
     poll_words: Vec<u16>,
     /// The sequence number of the next block.
     next_seq: u16,
+    /// Blocks written on this connection and not yet taken by the follower: (sequence, when
+    /// written), oldest first.
+    untaken: VecDeque<(u16, Instant)>,
+    /// When the last block was written.
+    last_write: Option<Instant>,
     /// The guard's `holder_lost` count last logged.
     holder_lost_seen: u64,
     /// The last readings (published with `reconnecting` while the link is down).
@@ -219,6 +235,8 @@ impl Link {
             poll_started: (now, 0),
             poll_words: Vec::new(),
             next_seq: 0,
+            untaken: VecDeque::new(),
+            last_write: None,
             holder_lost_seen: 0,
             state: RobotState {
                 seq: 0,
@@ -232,6 +250,7 @@ impl Link {
                 emergency_stop: false,
                 follower_status: 0,
                 heartbeat_echo: 0,
+                follower_stalled: false,
                 poll_us: 0,
                 last_error: None,
                 guard: Default::default(),
@@ -502,6 +521,16 @@ impl Link {
             });
             return Some(Request::WriteBlock(block(self.next_seq, &b, self.options.command_timeout_ms)));
         }
+        let probe_due = self
+            .last_write
+            .is_none_or(|t| now >= t + Span::from_micros(u64::from(self.options.command_timeout_ms) * 1000));
+        if self.state.follower_stalled
+            && probe_due
+            && let Some(b) = self.guard.rest_block()
+        {
+            self.flight = Some(Flight::Write { mode: 0, stopping: false });
+            return Some(Request::WriteBlock(block(self.next_seq, &b, self.options.command_timeout_ms)));
+        }
         if self.stopping.is_none() && now >= self.next_poll {
             // A late poll moves the schedule (it does not catch up with a burst).
             self.next_poll = self.next_poll.max(now) + Span::from_micros(self.options.poll_period.as_micros() as u64);
@@ -532,7 +561,8 @@ impl Link {
                 return;
             }
             (Flight::Open(Opening::Greet), Answer::Written) => {
-                self.next_seq = self.next_seq.wrapping_add(1);
+                self.untaken.clear();
+                self.written(now);
                 self.counters.stop_blocks_written += 1;
                 self.opened(now);
                 return;
@@ -548,7 +578,7 @@ impl Link {
                 return;
             }
             (Flight::Write { mode, stopping }, Answer::Written) => {
-                self.next_seq = self.next_seq.wrapping_add(1);
+                self.written(now);
                 let k = &mut self.counters;
                 match (mode, stopping) {
                     (0, _) => k.stop_blocks_written += 1,
@@ -563,6 +593,29 @@ impl Link {
         // another request.
         let e = RequestError::new(format!("{flight:?}"), RequestFailure::Mismatch(format!("{answer:?}")));
         self.failed(now, wall_us, flight, e);
+    }
+
+    /// The block with `next_seq` is written.
+    fn written(&mut self, now: Instant) {
+        // Bounded: a follower that takes nothing would grow it without end. The oldest entry
+        // stays (it is the one the stall is measured from).
+        self.last_write = Some(now);
+        if self.untaken.len() < UNTAKEN_MAX {
+            self.untaken.push_back((self.next_seq, now));
+        }
+        self.next_seq = self.next_seq.wrapping_add(1);
+    }
+
+    /// Whether the follower has taken every block written `command_timeout_ms` before `since`,
+    /// given 140 = `echo`; forgets the blocks taken.
+    fn follower_stalled(&mut self, echo: u16, since: Instant) -> bool {
+        // Sequences wrap: a block is taken when 140 is at or (by less than half the range)
+        // after its sequence.
+        while self.untaken.front().is_some_and(|&(seq, _)| echo.wrapping_sub(seq) < 0x8000) {
+            self.untaken.pop_front();
+        }
+        let timeout = Span::from_micros(u64::from(self.options.command_timeout_ms) * 1000);
+        self.untaken.front().is_some_and(|&(_, at)| at + timeout < since)
     }
 
     fn set_opening(&mut self, step: Opening) {
@@ -590,6 +643,17 @@ impl Link {
 
     /// A poll's four reads are in: one `robot/state`.
     fn polled(&mut self, now: Instant) {
+        let (echo, follower) = (self.poll_words[0], self.poll_words[1]);
+        let stalled = self.follower_stalled(echo, self.poll_started.0);
+        if stalled && !self.state.follower_stalled {
+            self.guard.handle_follower_stalled(now);
+            warn!(
+                heartbeat_echo = echo,
+                follower_status = follower,
+                "ur bridge: the follower has not taken a block for {} ms: its program is not running or the registers do not reach it",
+                self.options.command_timeout_ms
+            );
+        }
         let w = &self.poll_words;
         let (status, rest) = w.split_at(2);
         let (ur, rest) = rest.split_at(usize::from(POLL_READS[1].1));
@@ -601,6 +665,7 @@ impl Link {
         s.link = LinkState::Connected;
         s.heartbeat_echo = status[0];
         s.follower_status = status[1];
+        s.follower_stalled = stalled;
         s.robot_mode = at(regs::ROBOT_MODE);
         s.protective_stop = at(regs::PROTECTIVE_STOP) != 0;
         s.emergency_stop = at(regs::EMERGENCY_STOP) != 0;

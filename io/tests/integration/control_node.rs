@@ -110,6 +110,7 @@ async fn rig(cell: &str) -> Rig {
                 emergency_stop: false,
                 follower_status: 1,
                 heartbeat_echo: 0,
+                follower_stalled: false,
                 poll_us: 400,
                 last_error: (!up).then(|| "connection refused".to_owned()),
                 guard: Default::default(),

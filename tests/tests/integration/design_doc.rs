@@ -262,6 +262,7 @@ fn every_status() -> Vec<StatusCode> {
         FaultCause::EstimateTimeout,
         FaultCause::OperatorStop,
         FaultCause::NonFiniteCommand,
+        FaultCause::FollowerStalled,
     ];
     causes.extend(Axis::ALL.map(FaultCause::EstimateOutsideEnvelope));
     causes.extend(
@@ -307,6 +308,7 @@ fn status_name(s: StatusCode) -> &'static str {
         StatusCode::Fault(FaultCause::EstimateTimeout) => "Fault(EstimateTimeout)",
         StatusCode::Fault(FaultCause::OperatorStop) => "Fault(OperatorStop)",
         StatusCode::Fault(FaultCause::NonFiniteCommand) => "Fault(NonFiniteCommand)",
+        StatusCode::Fault(FaultCause::FollowerStalled) => "Fault(FollowerStalled)",
     }
 }
 
@@ -482,6 +484,7 @@ fn messages() -> Vec<(&'static str, serde_json::Value)> {
         emergency_stop: false,
         follower_status: 1,
         heartbeat_echo: 0,
+        follower_stalled: false,
         poll_us: 0,
         last_error: Some(String::new()),
         guard,
