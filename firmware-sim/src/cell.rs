@@ -236,6 +236,20 @@ impl Topic {
 }
 
 impl Record {
+    /// Forgets the series' entries before `t_s` (a long virtual-time run keeps what it reads).
+    pub fn forget_before(&mut self, t_s: f64) {
+        fn cut<T>(v: &mut Vec<(f64, T)>, t_s: f64) {
+            let n = v.iter().position(|e| e.0 >= t_s).unwrap_or(v.len());
+            v.drain(..n);
+        }
+        cut(&mut self.truth, t_s);
+        cut(&mut self.tcp, t_s);
+        cut(&mut self.commands, t_s);
+        cut(&mut self.statuses, t_s);
+        let n = self.estimates.iter().position(|e| e.0 >= t_s).unwrap_or(self.estimates.len());
+        self.estimates.drain(..n);
+    }
+
     fn t(&self, stamp_us: u64) -> f64 {
         (stamp_us as f64 - self.t0_us as f64) * 1e-6
     }

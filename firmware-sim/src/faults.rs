@@ -409,6 +409,17 @@ pub fn run_case(case: &Case, seed: u64, options: &MatrixOptions) -> Result<Outco
             cell.record().last_status().map(|s| &s.status)
         ));
     }
+    let mut outcome = episode(&mut cell, case, seed)?;
+    problems.append(&mut outcome.problems);
+    outcome.problems = problems;
+    Ok(outcome)
+}
+
+/// One fault episode on a cell that follows: `case` injected now, watched for [`WATCH_S`];
+/// then the person relaxes the ply, the fault ends, the arm must still be at rest; then the
+/// operator resets and enables, and the cell must follow again.
+pub fn episode(cell: &mut VirtualCell, case: &Case, seed: u64) -> Result<Outcome, VirtualError> {
+    let mut problems = Vec::new();
     let at = cell.now_s();
     let statuses_before = cell.record().statuses.len();
     let foreign_before = cell.link().counters().commands_foreign;
@@ -456,7 +467,7 @@ pub fn run_case(case: &Case, seed: u64, options: &MatrixOptions) -> Result<Outco
         ang = ang.max(norm3(&d[3..]) / dt);
     }
     let bound_s =
-        detect_s(&cell, case.detect).map(|d| d + top_speed / l.linear_acceleration + top_rate / l.angular_acceleration + MARGIN_S);
+        detect_s(cell, case.detect).map(|d| d + top_speed / l.linear_acceleration + top_rate / l.angular_acceleration + MARGIN_S);
     let stop_s = if case.detect == Detect::NoStop {
         None
     } else {
@@ -478,21 +489,8 @@ pub fn run_case(case: &Case, seed: u64, options: &MatrixOptions) -> Result<Outco
             problems.push(format!("{ang:.3} rad/s² on the way (limit {})", l.angular_acceleration));
         }
     }
-    // Every pair of consecutive follow blocks the bridge wrote (the whole run), against the
-    // limits over their spacing; one register unit per component of rounding allowed.
-    let unit = 1.0 / plyfollow_io::ur::codec::LINEAR_VELOCITY_SCALE * 3f64.sqrt();
-    let mut block_accel = 0.0f64;
-    for w in cell.written().windows(2) {
-        let ((t0, m0, v0), (t1, m1, v1)) = (w[0], w[1]);
-        if m0 != 1 || m1 != 1 {
-            continue;
-        }
-        let dt = (t1 - t0).max(1e-6);
-        let d: [f64; 6] = core::array::from_fn(|i| v1[i] - v0[i]);
-        let r = ((norm3(&d[..3]) - unit).max(0.0) / (l.linear_acceleration * dt))
-            .max((norm3(&d[3..]) - unit).max(0.0) / (l.angular_acceleration * dt));
-        block_accel = block_accel.max(r);
-    }
+    let written: Vec<_> = cell.written().iter().filter(|w| w.0 >= at).copied().collect();
+    let block_accel = block_accel(&written, &l);
     if block_accel > 1.0 + 1e-9 {
         problems.push(format!(
             "written blocks change {:.2}× faster than the acceleration limits allow",
@@ -564,6 +562,26 @@ pub fn run_case(case: &Case, seed: u64, options: &MatrixOptions) -> Result<Outco
         recovered,
         problems,
     })
+}
+
+/// The largest change between consecutive follow blocks of `blocks` (as [`VirtualCell::written`]
+/// lists them), as a share of what the acceleration limits allow over their spacing; one
+/// register unit per component of rounding is allowed. At most 1 when the guard holds.
+pub fn block_accel(blocks: &[(f64, u16, [f64; 6])], l: &plyfollow_core::LimitParams) -> f64 {
+    let unit = 1.0 / plyfollow_io::ur::codec::LINEAR_VELOCITY_SCALE * 3f64.sqrt();
+    let mut worst = 0.0f64;
+    for w in blocks.windows(2) {
+        let ((t0, m0, v0), (t1, m1, v1)) = (w[0], w[1]);
+        if m0 != 1 || m1 != 1 {
+            continue;
+        }
+        let dt = (t1 - t0).max(1e-6);
+        let d: [f64; 6] = core::array::from_fn(|i| v1[i] - v0[i]);
+        let lin = (norm3(&d[..3]) - unit).max(0.0) / (l.linear_acceleration * dt);
+        let ang = (norm3(&d[3..]) - unit).max(0.0) / (l.angular_acceleration * dt);
+        worst = worst.max(lin).max(ang);
+    }
+    worst
 }
 
 /// The matrix as a Markdown table: per case, the bound (its formula's value for the slowest

@@ -5,6 +5,7 @@
 //!   recorder.
 //! - [`demo`] — `plyfollow-sim demo`: a scenario, a summary, a plot.
 //! - [`faults`] — the fault matrix in virtual time (`plyfollow-sim faults`).
+//! - [`soak`] — hours of randomised people and faults in virtual time (`plyfollow-sim soak`).
 //! - [`truth_estimator`] — the truth stand-in for perception (a test stand-in, not a model).
 //! - [`virtual_cell`] — [`virtual_cell::VirtualCell`], the same closed loop in virtual time,
 //!   deterministic (the nodes' state machines joined by a seeded transport).
@@ -12,5 +13,6 @@
 pub mod cell;
 pub mod demo;
 pub mod faults;
+pub mod soak;
 pub mod truth_estimator;
 pub mod virtual_cell;

@@ -8,6 +8,7 @@
 //! - `figure`: depth frames of the ply at rest and under each kind of deformation.
 //! - `scenarios`: the person scenarios available.
 //! - `faults`: the fault matrix in virtual time (the README's table).
+//! - `soak`: hours of randomised people and faults in virtual time, every tick checked.
 
 use std::path::PathBuf;
 use std::time::Duration;
@@ -53,6 +54,31 @@ enum Command {
     /// The fault matrix in virtual time: every fault injected while the person moves, each
     /// checked against its bound on every seed; prints the table (Markdown).
     Faults(FaultsArgs),
+    /// Hours of virtual time: a randomised person, faults at random moments, every safety
+    /// invariant checked on every control tick; prints a report (exit status 1 on a violation).
+    Soak(SoakArgs),
+}
+
+#[derive(clap::Args)]
+struct SoakArgs {
+    /// The SIL configuration.
+    #[arg(long, default_value = "config/sim.toml")]
+    config: PathBuf,
+    /// Virtual hours.
+    #[arg(long, default_value_t = 1.0)]
+    hours: f64,
+    /// The seed of the person, the faults and the transport.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Mean time between fault episodes, s.
+    #[arg(long, default_value_t = 40.0)]
+    mean_gap_s: f64,
+    /// Also write the report as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
 }
 
 #[derive(clap::Args)]
@@ -230,7 +256,53 @@ fn run(cli: Cli) -> Result<()> {
         Command::Figure(a) => render_figure(a),
         Command::Scenarios(a) => list_scenarios(a),
         Command::Faults(a) => fault_matrix(a),
+        Command::Soak(a) => soak(a),
     }
+}
+
+fn soak(args: SoakArgs) -> Result<()> {
+    use plyfollow_sim::soak;
+    let SoakArgs {
+        config,
+        hours,
+        seed,
+        mean_gap_s,
+        json,
+        quiet,
+    } = args;
+    if !(hours.is_finite() && hours > 0.0 && hours <= 1000.0) {
+        bail!("--hours {hours}: must be in (0, 1000]");
+    }
+    if !(mean_gap_s.is_finite() && mean_gap_s >= 1.0) {
+        bail!("--mean-gap-s {mean_gap_s}: must be at least 1");
+    }
+    let bar = if quiet {
+        indicatif::ProgressBar::hidden()
+    } else {
+        indicatif::ProgressBar::new((hours * 3600.0) as u64)
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} virtual s · {elapsed} · eta {eta}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let options = soak::SoakOptions {
+        mean_gap_s,
+        ..soak::SoakOptions::new(config, hours, seed)
+    };
+    let report = soak::run_soak(&options, |t| bar.set_position(t as u64))?;
+    bar.finish_and_clear();
+    print!("{}", report.to_text());
+    if let Some(path) = json {
+        let text = serde_json::to_vec_pretty(&report).context("encoding the report")?;
+        std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
+    }
+    if report.violations > 0 {
+        bail!(
+            "{} invariant violations (above); replay: plyfollow-sim soak --hours {hours} --seed {seed} --mean-gap-s {mean_gap_s}",
+            report.violations
+        );
+    }
+    Ok(())
 }
 
 fn fault_matrix(args: FaultsArgs) -> Result<()> {

@@ -173,6 +173,8 @@ pub struct VirtualOptions {
     pub config: PathBuf,
     /// The person's scenario (default: the file's `sim.scenario`).
     pub scenario: Option<String>,
+    /// A scenario made in code, instead of a named one (the soak's).
+    pub person: Option<plyfollow_world::person::Scenario>,
     /// The seed of the transport and of the stand-in's noise (the world keeps `sim.seed`).
     pub seed: u64,
     /// What estimates: the model (rendered frames through the perception node's machine) or the
@@ -194,6 +196,7 @@ impl VirtualOptions {
         VirtualOptions {
             config: config.into(),
             scenario: None,
+            person: None,
             seed,
             estimator: EstimatorChoice::Truth(TruthOptions::default()),
             timing: ModelTiming::default(),
@@ -323,9 +326,30 @@ pub struct VirtualCell {
     intruder_seq: u64,
     /// Control node restarts so far.
     restarts: u64,
+    /// Each control tick, when watched ([`VirtualCell::watch_ticks`]).
+    ticks: Option<Vec<TickInfo>>,
+    /// Real exposure time (virtual µs) of the recent frames, by sequence number.
+    exposures: std::collections::VecDeque<(u64, u64)>,
+    /// The newest frame an estimate delivered to the control node was made from.
+    newest_estimated_frame: Option<u64>,
     /// Every twist block the bridge wrote and the controller took: (virtual s the bridge sent
     /// it, mode, twist).
     written: Vec<(f64, u16, [f64; 6])>,
+}
+
+/// One control tick, as the soak's invariants see it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TickInfo {
+    /// Virtual time, s.
+    pub t_s: f64,
+    /// The core's mode after the tick.
+    pub mode: plyfollow_core::Mode,
+    /// The twist it commanded (base frame).
+    pub command: [f64; 6],
+    /// How old, in truth, the frame of the newest estimate the control node had received was
+    /// (s from its real exposure; `None`: none yet). A clock step fools the node's view of it,
+    /// not this one.
+    pub estimate_age_s: Option<f64>,
 }
 
 /// What estimates in the cell.
@@ -412,9 +436,13 @@ impl VirtualCell {
         let Prepared {
             loaded,
             sim,
-            script,
-            scenario_s,
+            mut script,
+            mut scenario_s,
         } = spec.prepare(|_, _| {})?;
+        if let Some(person) = &options.person {
+            script = person.script().map_err(CellError::from)?;
+            scenario_s = person.duration_s();
+        }
         let world = SimWorld::new(sim.clone(), script, EPOCH_US)?;
         let (ur, link_faults) = (world.ur(), world.link());
         let session = SessionId(0x5e55_1011 ^ u128::from(options.seed));
@@ -493,6 +521,9 @@ impl VirtualCell {
             faults: Vec::new(),
             intruder_seq: 0,
             restarts: 0,
+            ticks: None,
+            exposures: std::collections::VecDeque::new(),
+            newest_estimated_frame: None,
             written: Vec::new(),
             options,
         };
@@ -765,6 +796,11 @@ impl VirtualCell {
             _ => None,
         });
         let stalled = self.has(|f| f == CellFault::CameraStall);
+        let exposed_us = c.truth.stamp_us.saturating_sub(EPOCH_US);
+        if self.exposures.len() >= 256 {
+            self.exposures.pop_front();
+        }
+        self.exposures.push_back((c.truth.frame_seq, exposed_us));
         let restamp = |us: u64| step.map_or(us, |d| us.saturating_add_signed(d));
         let bytes = serde_json::to_vec(&c.truth)?;
         if matches!(self.perceiver, Perceiver::Truth(_)) {
@@ -874,6 +910,29 @@ impl VirtualCell {
         Ok(())
     }
 
+    /// Keeps every control tick from now on for [`VirtualCell::take_ticks`] (or stops).
+    pub fn watch_ticks(&mut self, on: bool) {
+        self.ticks = on.then(Vec::new);
+    }
+
+    /// The ticks kept since the last call.
+    pub fn take_ticks(&mut self) -> Vec<TickInfo> {
+        self.ticks.as_mut().map(std::mem::take).unwrap_or_default()
+    }
+
+    /// Forgets what was recorded before virtual time `t_s` (the record's series, the
+    /// controller's trace, the blocks written), so a long run keeps only what it still reads.
+    pub fn forget_before(&mut self, t_s: f64) {
+        self.record.forget_before(t_s);
+        let keep = |v: &mut Vec<(f64, [f64; 6])>| {
+            let n = v.partition_point(|s| s.0 < t_s);
+            v.drain(..n);
+        };
+        keep(&mut self.trace);
+        let n = self.written.partition_point(|s| s.0 < t_s);
+        self.written.drain(..n);
+    }
+
     /// The perception node's statuses so far (model path; empty with the stand-in).
     pub fn perception_statuses(&self) -> &[PerceptionStatus] {
         match &self.perceiver {
@@ -959,6 +1018,7 @@ impl VirtualCell {
             }
             (Node::Control, Payload::Sample(Topic::Estimate, bytes)) => match serde_json::from_slice::<Estimate>(&bytes) {
                 Ok(m) => {
+                    self.newest_estimated_frame = self.newest_estimated_frame.max(Some(m.frame_seq));
                     let _: Receipt = self.ports.receive_estimate(&m, wall, at);
                 }
                 Err(_) => self.ports.receive_malformed(),
@@ -1017,6 +1077,25 @@ impl VirtualCell {
             self.publish(Topic::Command, bytes);
         }
         self.control.run_once(instant(now));
+        if self.ticks.is_some() {
+            let exposed = self
+                .newest_estimated_frame
+                .and_then(|f| self.exposures.iter().find(|e| e.0 == f).map(|e| e.1));
+            let c = self.control.controller();
+            let info = TickInfo {
+                t_s: now as f64 * 1e-6,
+                mode: c.mode(),
+                command: c.last_command().to_array(),
+                // A frame older than the window kept is at least that old.
+                estimate_age_s: self.newest_estimated_frame.map(|_| {
+                    let oldest = self.exposures.front().map_or(0, |e| e.1);
+                    now.saturating_sub(exposed.unwrap_or(oldest)) as f64 * 1e-6
+                }),
+            };
+            if let Some(t) = self.ticks.as_mut() {
+                t.push(info);
+            }
+        }
         while let Some(cmd) = self.ports.pop_command() {
             self.commands_produced += 1;
             if !self.ports.is_muted() {

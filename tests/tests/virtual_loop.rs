@@ -304,3 +304,21 @@ fn every_fault_of_the_matrix_stops_the_robot_within_its_bound_and_recovers_in_vi
     assert!(failed.is_empty(), "{}", failed.join("\n"));
     assert_eq!(outcomes.len(), 2 * cases.len());
 }
+
+/// An hour of virtual time (`plyfollow-sim soak --hours 1`): a randomised person, faults of the
+/// matrix at random moments, every safety invariant checked on every control tick.
+#[test]
+fn an_hour_of_people_and_faults_keeps_every_safety_invariant_in_virtual_time() {
+    let seed = seed(1);
+    let options = plyfollow_sim::soak::SoakOptions::new(shipped_config(), 1.0, seed);
+    let r = plyfollow_sim::soak::run_soak(&options, |_| {}).unwrap_or_else(|e| panic!("{}", plyfollow_io::error_report(&e)));
+    eprint!("{}", r.to_text());
+    assert!(
+        r.violations == 0,
+        "{} violations; replay: plyfollow-sim soak --hours 1 --seed {seed} (or PLYFOLLOW_SEED={seed} cargo test --workspace --test virtual_loop an_hour)",
+        r.violations
+    );
+    assert!(r.hours >= 1.0 - 1e-9 && r.ticks >= 449_000, "{} ticks", r.ticks);
+    assert!(r.faults >= 30, "{} faults", r.faults);
+    assert!(r.following_share > 0.7, "following {:.0} % of the time", 100.0 * r.following_share);
+}
