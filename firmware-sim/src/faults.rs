@@ -466,8 +466,7 @@ pub fn episode(cell: &mut VirtualCell, case: &Case, seed: u64) -> Result<Outcome
         lin = lin.max(norm3(&d[..3]) / dt);
         ang = ang.max(norm3(&d[3..]) / dt);
     }
-    let bound_s =
-        detect_s(cell, case.detect).map(|d| d + top_speed / l.linear_acceleration + top_rate / l.angular_acceleration + MARGIN_S);
+    let bound_s = detect_s(cell, case.detect).map(|d| d + top_speed / l.linear_acceleration + top_rate / l.angular_acceleration + MARGIN_S);
     let stop_s = if case.detect == Detect::NoStop {
         None
     } else {

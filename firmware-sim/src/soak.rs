@@ -83,6 +83,10 @@ pub struct SoakReport {
     pub stops: BTreeMap<String, StopStats>,
     /// Share of the time following.
     pub following_share: f64,
+    /// Stops nobody injected (the core left following on its own: the person outran the robot,
+    /// an unreachable pose, …), by the status they were reported with. Not violations (each is
+    /// a stop, which the invariants check), but each is time the person was not followed.
+    pub unplanned: BTreeMap<String, u64>,
     /// Invariant violations (zero expected).
     pub violations: u64,
     /// The first violations, in words.
@@ -126,6 +130,9 @@ impl SoakReport {
             };
             let _ = writeln!(s, "{name:<34} {:>5} {worst:>10} {bound:>9}", st.count);
         }
+        for (status, n) in &self.unplanned {
+            let _ = writeln!(s, "stops nobody injected: {n} × {status}");
+        }
         let _ = writeln!(s, "invariant violations: {}", self.violations);
         for v in &self.first_violations {
             let _ = writeln!(s, "  {v}");
@@ -135,7 +142,10 @@ impl SoakReport {
 }
 
 /// A person for `duration_s`: holds, walks, lifts, turns and wanders, each at most 0.12 m/s and
-/// 0.25 rad/s, staying within ±0.25 m (x, y), ±0.08 m (z) and ±20° (rz) of where they start.
+/// 0.25 rad/s, staying within ±0.2 m on x, −0.1 to +0.25 m on y (towards the robot's base the
+/// arm soon reaches poses it cannot take: a protective stop, seen with ±0.25 m), ±0.08 m on z
+/// and ±20° on rz of where they start, plus the wanders' (at most twice their 0.06 m and
+/// 0.03 m scales).
 pub fn random_person(seed: u64, duration_s: f64) -> Scenario {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_9e45);
     let mut segments = Vec::new();
@@ -152,8 +162,8 @@ pub fn random_person(seed: u64, duration_s: f64) -> Scenario {
                 // A walk (x, y), sometimes with a lift or a turn: a minimum-jerk move, whose
                 // peak speed is 1.875 × distance / duration.
                 let target = [
-                    rng.random_range(-0.25..0.25),
-                    rng.random_range(-0.25..0.25),
+                    rng.random_range(-0.2..0.2),
+                    rng.random_range(-0.1..0.25),
                     rng.random_range(-0.08..0.08),
                 ];
                 let by = [
@@ -180,8 +190,8 @@ pub fn random_person(seed: u64, duration_s: f64) -> Scenario {
             _ => {
                 let d = rng.random_range(5.0..20.0);
                 let amplitude = Offset {
-                    x: 0.08,
-                    y: 0.08,
+                    x: 0.06,
+                    y: 0.06,
                     z: 0.03,
                     ry_deg: 0.0,
                     rz_deg: 8.0,
@@ -307,6 +317,7 @@ pub fn run_soak(o: &SoakOptions, progress: impl Fn(f64)) -> Result<SoakReport, V
     let mut rng = ChaCha8Rng::seed_from_u64(o.seed ^ 0xfa17_5eed);
     let mut stops: BTreeMap<String, StopStats> = BTreeMap::new();
     let mut faults_n = 0u64;
+    let mut unplanned = BTreeMap::new();
     // The blocks checked so far: how many, and the last one's time.
     let mut blocks = (0u64, f64::NEG_INFINITY);
     cell.watch_ticks(true);
@@ -334,19 +345,30 @@ pub fn run_soak(o: &SoakOptions, progress: impl Fn(f64)) -> Result<SoakReport, V
         inv.violate("the core did not leave Disabled at the start".into());
     }
     while total_s - cell.now_s() > 1e-6 {
-        // Following for a while (a failed recovery is retried first).
-        if cell.record().last_status().is_none_or(|s| s.mode != Mode::Following) {
+        // Following for a while; a stop nobody injected is counted, and recovered from as
+        // after a fault: the person relaxes the ply, the operator resets and enables.
+        if let Some(s) = cell.record().last_status().filter(|s| s.mode != Mode::Following) {
+            *unplanned.entry(s.status.clone()).or_insert(0) += 1;
+            // A protective stop (an unreachable pose) is unlocked on the pendant first.
+            cell.unlock();
+            cell.world_mut().relax_person(1.0)?;
+            cell.run_for(1.5)?;
             cell.operator(plyfollow_io::OperatorCommand::Reset);
             cell.run_for(0.3)?;
             cell.enable(2.0)?;
+            cell.world_mut().resume_person(10.0);
+            check(&mut cell, &mut inv, &mut blocks);
         }
         let gap = -o.mean_gap_s * (1.0 - rng.random::<f64>()).ln();
         let end = (cell.now_s() + gap).min(total_s);
-        // To the microsecond (virtual time counts whole µs).
+        // To the microsecond (virtual time counts whole µs); a stop ends the gap early.
         while end - cell.now_s() > 1e-6 {
-            cell.run_for((end - cell.now_s()).min(5.0))?;
+            cell.run_for((end - cell.now_s()).min(1.0))?;
             check(&mut cell, &mut inv, &mut blocks);
             progress(cell.now_s());
+            if cell.record().last_status().is_some_and(|s| s.mode != Mode::Following) {
+                break;
+            }
         }
         if total_s - cell.now_s() <= 1e-6 {
             break;
@@ -387,6 +409,7 @@ pub fn run_soak(o: &SoakOptions, progress: impl Fn(f64)) -> Result<SoakReport, V
         faults: faults_n,
         stops,
         following_share: inv.following as f64 / inv.ticks.max(1) as f64,
+        unplanned,
         violations: inv.violations,
         first_violations: inv.first,
         wall_s: started.elapsed().as_secs_f64(),
@@ -460,8 +483,11 @@ mod tests {
         assert!(s.duration_s() >= 600.0);
         for k in 0..6000 {
             let o = script.offset_at(k as f64 * 0.1);
-            assert!(o[0].abs() <= 0.25 + 0.08 + 1e-9 && o[1].abs() <= 0.25 + 0.08 + 1e-9, "{o:?} at {k}");
-            assert!(o[2].abs() <= 0.08 + 0.03 + 1e-9, "{o:?}");
+            assert!(
+                o[0].abs() <= 0.2 + 0.12 + 1e-9 && (-0.22 - 1e-9..=0.37 + 1e-9).contains(&o[1]),
+                "{o:?} at {k}"
+            );
+            assert!(o[2].abs() <= 0.08 + 0.06 + 1e-9, "{o:?}");
         }
         assert_ne!(random_person(7, 60.0), random_person(8, 60.0));
     }

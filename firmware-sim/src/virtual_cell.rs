@@ -371,8 +371,9 @@ struct ModelNode {
     statuses: Vec<PerceptionStatus>,
 }
 
-/// The ensemble, run serially (the members' threads would only cost here), with its time
-/// replaced by the modelled one and the cell's model faults applied to its output.
+/// The ensemble, run serially (on the members' threads it was no faster: BENCHMARKS.md,
+/// "Virtual time"), with its time replaced by the modelled one and the cell's model faults
+/// applied to its output.
 struct FaultyModel {
     estimator: Estimator,
     inference_us: u64,
@@ -1104,7 +1105,11 @@ impl VirtualCell {
             }
         }
         while self.ports.pop_event().is_some() {}
+        let dead = self.has(|f| f == CellFault::ControlDead);
         while let Some(w) = self.ports.pop_window() {
+            if dead {
+                continue;
+            }
             let status = self.ports.status(&w, self.wall_us());
             let bytes = serde_json::to_vec(&status)?;
             self.publish(Topic::Status, bytes);

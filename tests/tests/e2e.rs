@@ -1,6 +1,10 @@
-//! End to end, in software in the loop: the simulated cell (`plyfollow-sim`'s world with its
-//! emulated UR controller on real Modbus TCP) and the real nodes — perception (the truth
-//! stand-in), the control node, the UR bridge — on real Zenoh over loopback, in real time.
+//! End to end on the wall clock, the smoke tests of the real shells: the simulated cell
+//! (`plyfollow-sim`'s world with its emulated UR controller on real Modbus TCP) and the real
+//! nodes — perception (the truth stand-in), the control node, the UR bridge — on real Zenoh over
+//! loopback, in real time: the demo's follow, and a bridge that dies (its real task gone, the
+//! follower's watchdog on real registers). The closed loop's logic (these and the silent control
+//! node, protective stop, set-reference, operator stop, every fault of the matrix) is tested in
+//! virtual time, deterministically (`virtual_loop.rs`).
 //! Each test is its own cell (own name, Modbus port and Zenoh port), so they run side by side.
 //! A scenario that fails while the machine itself stopped (see
 //! [`plyfollow_tests::FreezeWatch`]) runs again, at most three times in all, and says so.
@@ -8,11 +12,10 @@
 
 use std::time::Duration;
 
-use plyfollow_core::{Deformation, Mode};
-use plyfollow_io::{OperatorCommand, ZenohArgs};
+use plyfollow_core::Mode;
+use plyfollow_io::ZenohArgs;
 use plyfollow_sim::cell::{CellOptions, Record, SilCell, free_port, shipped_config};
 use plyfollow_tests::{DemoCheck, FOLLOW_DEMO_CHECKS, err_of, retry_if_the_machine_froze, within_rest};
-use plyfollow_world::ur::Fault;
 use tokio_modbus::client::Reader;
 
 fn options(cell: &str, scenario: &str) -> CellOptions {
@@ -130,52 +133,6 @@ async fn the_robot_follows_each_motion_with_the_right_sign_and_the_ply_returns_t
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn when_the_control_node_goes_silent_the_bridge_stops_the_robot() {
-    async fn attempt() {
-        let cell = start(options("e2e-silent", "follow_demo")).await.unwrap();
-        let address = cell.config.config.ur.address.clone();
-        let speed = follow_into_the_step_back(&cell).await;
-        // Its commands stop; it stays alive (its liveliness token too), so only the last command's
-        // validity can stop the robot.
-        let silent_at = cell.now_s();
-        cell.mute_control();
-        // At rest within the command's validity (50 ms) + the deceleration (≤ 0.25 m/s at the
-        // follower's 0.5 m/s²: 0.5 s) + the camera's 30 Hz sampling and scheduling margin.
-        let valid_s = cell.config.config.control.command_valid_for_ms * 1e-3;
-        let bound = valid_s + speed / cell.config.config.core.limits.linear_acceleration + 0.35;
-        cell.wait_for("the robot to come to rest", Duration::from_secs(3), |r| {
-            r.tcp.last().is_some_and(|s| s.0 > silent_at + 0.2) && r.tcp_speed(0.1).is_some_and(|v| v < 0.002)
-        })
-        .await
-        .unwrap();
-        let rest_at = came_to_rest_at(&cell.record());
-        eprintln!(
-            "silent control: moving at {speed:.3} m/s, at rest {:.3} s later (bound {bound:.3} s)",
-            rest_at - silent_at
-        );
-        assert!(
-            rest_at - silent_at <= bound,
-            "at rest {:.3} s after the control node went silent; bound {bound:.3} s",
-            rest_at - silent_at
-        );
-        // The bridge wrote mode 0 (follower status 3, "stopped by mode"), not the watchdog (2).
-        assert_eq!(follower_status(&address).await, 3);
-        let last = *cell.record().commands.last().unwrap();
-        assert!(
-            last.0 <= silent_at + 0.02,
-            "no command after the node went silent (last at {:.3} s)",
-            last.0
-        );
-        assert!(
-            last.1.twist.iter().any(|v| *v != 0.0),
-            "the last command was still a motion: only its expiry can have stopped the robot"
-        );
-        cell.shutdown().await.unwrap();
-    }
-    retry_if_the_machine_froze(attempt).await;
-}
-
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn when_the_bridge_dies_the_followers_watchdog_stops_the_robot() {
     async fn attempt() {
         let mut cell = start(options("e2e-bridge", "follow_demo")).await.unwrap();
@@ -200,86 +157,6 @@ async fn when_the_bridge_dies_the_followers_watchdog_stops_the_robot() {
         assert!(rest_at - died_at <= bound, "the watchdog took too long: {:.3} s", rest_at - died_at);
         // The follower stopped by its watchdog: status 2.
         assert_eq!(follower_status(&address).await, 2);
-        cell.shutdown().await.unwrap();
-    }
-    retry_if_the_machine_froze(attempt).await;
-}
-
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_protective_stop_faults_the_core_and_reset_works_only_after_unlock() {
-    async fn attempt() {
-        let cell = start(options("e2e-pstop", "stand_still")).await.unwrap();
-        cell.enable(Duration::from_secs(5)).await.unwrap();
-        cell.inject(Fault::ProtectiveStop, None).await.unwrap();
-        cell.wait_for("fault 102 (protective stop)", Duration::from_secs(3), |r| {
-            r.last_status().is_some_and(|s| s.mode == Mode::Fault && s.status_code == 102)
-        })
-        .await
-        .unwrap();
-        let t = cell.now_s();
-        cell.wait_for("zero commands", Duration::from_secs(2), |r| {
-            r.commands.last().is_some_and(|c| c.0 > t && c.1.twist.iter().all(|v| *v == 0.0))
-        })
-        .await
-        .unwrap();
-        // Reset is refused while the robot is still stopped.
-        cell.operator(OperatorCommand::Reset).await.unwrap();
-        tokio::time::sleep(Duration::from_millis(500)).await;
-        let s = cell.record().last_status().cloned().unwrap();
-        assert_eq!((s.mode, s.status_code), (Mode::Fault, 102), "reset must be refused before unlock");
-        cell.unlock().await.unwrap();
-        cell.wait_for("the robot state to show the unlock", Duration::from_secs(3), |r| {
-            r.last_robot().is_some_and(|s| !s.protective_stop)
-        })
-        .await
-        .unwrap();
-        cell.operator(OperatorCommand::Reset).await.unwrap();
-        cell.wait_for("disabled after reset", Duration::from_secs(3), |r| {
-            r.last_status().is_some_and(|s| s.mode == Mode::Disabled)
-        })
-        .await
-        .unwrap();
-        cell.enable(Duration::from_secs(5)).await.unwrap();
-        cell.shutdown().await.unwrap();
-    }
-    retry_if_the_machine_froze(attempt).await;
-}
-
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn set_reference_while_following_moves_the_rest_and_an_operator_stop_latches() {
-    async fn attempt() {
-        let cell = start(options("e2e-operator", "stand_still")).await.unwrap();
-        let reference = cell.config.config.core.reference;
-        cell.enable(Duration::from_secs(5)).await.unwrap();
-        let start = last_tcp(&cell.record());
-        // A rest state 6 cm longer: with the person still, the robot backs away (−y) by 6 cm.
-        let new_ref = Deformation::new(reference.x, reference.y + 0.06, reference.z, reference.ry, reference.rz);
-        cell.operator(OperatorCommand::SetReference { reference: new_ref }).await.unwrap();
-        cell.wait_for("the new reference in control/status", Duration::from_secs(2), |r| {
-            r.last_status().is_some_and(|s| (s.reference.y - new_ref.y).abs() < 1e-9)
-        })
-        .await
-        .unwrap();
-        cell.wait_for("the ply at the new rest", Duration::from_secs(6), |r| {
-            r.mean_truth(0.3).is_some_and(|d| within_rest(d, new_ref))
-        })
-        .await
-        .unwrap();
-        let moved = last_tcp(&cell.record())[1] - start[1];
-        assert!(
-            moved < -0.03,
-            "the robot should have moved −y (away from the person), moved {moved:+.3}"
-        );
-        cell.operator(OperatorCommand::Stop).await.unwrap();
-        cell.wait_for("fault 108 (operator stop)", Duration::from_secs(2), |r| {
-            r.last_status().is_some_and(|s| s.mode == Mode::Fault && s.status_code == 108)
-        })
-        .await
-        .unwrap();
-        // Enable alone does not clear it.
-        cell.operator(OperatorCommand::Enable).await.unwrap();
-        tokio::time::sleep(Duration::from_millis(400)).await;
-        assert_eq!(cell.record().last_status().unwrap().status_code, 108);
         cell.shutdown().await.unwrap();
     }
     retry_if_the_machine_froze(attempt).await;

@@ -320,5 +320,6 @@ fn an_hour_of_people_and_faults_keeps_every_safety_invariant_in_virtual_time() {
     );
     assert!(r.hours >= 1.0 - 1e-9 && r.ticks >= 449_000, "{} ticks", r.ticks);
     assert!(r.faults >= 30, "{} faults", r.faults);
-    assert!(r.following_share > 0.7, "following {:.0} % of the time", 100.0 * r.following_share);
+    assert!(r.following_share > 0.8, "following {:.0} % of the time", 100.0 * r.following_share);
+    assert!(r.unplanned.is_empty(), "stops nobody injected: {:?}", r.unplanned);
 }

@@ -79,7 +79,8 @@ pub enum Segment {
         duration_s: f64,
         /// The seed.
         seed: u64,
-        /// The largest excursion on each axis.
+        /// The excursion's scale on each axis: the walk is the mean of three sines, each
+        /// starting from zero, so it reaches at most twice this (less once scaled to the speed).
         amplitude: Offset,
         /// The walk is scaled down until its peak linear speed is at most this, m/s.
         max_speed_m_s: f64,

@@ -755,6 +755,10 @@ mod tests {
         now: Instant,
         regs: Vec<u16>,
         written: Vec<[u16; regs::BLOCK_LEN as usize]>,
+        /// When each of `written` was written.
+        written_at: Vec<Instant>,
+        /// The follower takes each block at once (140 = its sequence); off: a stopped program.
+        taking: bool,
     }
 
     impl Rig {
@@ -767,6 +771,8 @@ mod tests {
                 now: Instant::ZERO,
                 regs,
                 written: Vec::new(),
+                written_at: Vec::new(),
+                taking: true,
             }
         }
 
@@ -790,8 +796,11 @@ mod tests {
                     }
                     Request::WriteBlock(b) => {
                         self.regs[usize::from(regs::SEQ_START)..=usize::from(regs::ANGULAR_ACCELERATION)].copy_from_slice(&b);
-                        self.regs[usize::from(regs::LAST_SEQ)] = b[0];
+                        if self.taking {
+                            self.regs[usize::from(regs::LAST_SEQ)] = b[0];
+                        }
                         self.written.push(b);
+                        self.written_at.push(self.now);
                         self.link.handle_answer(self.now, wall, Answer::Written);
                     }
                     Request::Disconnect => {}
@@ -950,6 +959,67 @@ mod tests {
         let last = rig.written.last().unwrap();
         assert_eq!(last[1], 0, "mode 0 at the end");
         assert!(rig.link.counters().ramp_blocks_written > 0);
+    }
+
+    #[test]
+    fn a_follower_that_stops_taking_blocks_is_reported_and_the_guard_restarts_from_rest() {
+        let mut rig = Rig::new();
+        let holder = SessionId(7);
+        rig.link.handle_events(rig.now, WALL0, [Event::Claim(holder, true)]);
+        rig.run(None);
+        let command = |i: u64, now: Instant| TwistCommand {
+            session: holder,
+            seq: i,
+            stamp_us: WALL0 + now.micros,
+            valid_for_us: 50_000,
+            mode: CommandMode::Follow,
+            twist: [0.002 * i.min(25) as f64, 0.0, 0.0, 0.0, 0.0, 0.0],
+            acceleration: 0.5,
+            angular_acceleration: 1.0,
+        };
+        let mut stalled_at = None;
+        let mut first_after = None;
+        for i in 1..=60u64 {
+            rig.now = ms(8 * i);
+            if i == 10 {
+                rig.taking = false;
+            }
+            if i == 45 {
+                rig.taking = true;
+            }
+            rig.link
+                .handle_events(rig.now, WALL0 + rig.now.micros, [Event::Command(command(i, rig.now))]);
+            let before = rig.written.len();
+            rig.run(None);
+            let states = rig.states();
+            if stalled_at.is_none() && states.iter().any(|s| s.follower_stalled) {
+                stalled_at = Some(8 * i);
+                first_after = Some(before);
+            }
+            if i == 44 {
+                assert!(
+                    states.iter().all(|s| s.follower_stalled),
+                    "stalled while nothing is taken: {states:?}"
+                );
+            }
+            if i == 47 {
+                assert!(states.iter().all(|s| !s.follower_stalled), "taken again: {states:?}");
+            }
+        }
+        // The first block not taken went out at 80 ms; stalled from the first poll that began
+        // more than command_timeout_ms (100) after it.
+        let t = stalled_at.unwrap();
+        assert!((180..=196).contains(&t), "stalled at {t} ms");
+        // From there the guard takes the arm as at rest: a mode-0 block, then (the command
+        // being far from rest) the next follow block within the acceleration limit from zero
+        // since that block, never the twist the arm no longer has.
+        let from = first_after.unwrap();
+        let mode0 = from + rig.written[from..].iter().position(|b| b[1] == 0).unwrap();
+        let next = mode0 + rig.written[mode0..].iter().position(|b| b[1] == 1).unwrap();
+        let v = f64::from(codec::decode_signed(rig.written[next][2])) / codec::LINEAR_VELOCITY_SCALE;
+        let dt = rig.written_at[next].saturating_duration_since(rig.written_at[mode0]).as_secs_f64();
+        assert!(v <= 0.5 * dt + 1e-9, "{v} m/s {dt} s after the mode-0 block");
+        assert!(dt > 0.05, "the guard waited for the acceleration limit ({dt} s)");
     }
 
     #[test]
