@@ -4,7 +4,8 @@
 //! the way (the blocks the bridge wrote, and the controller's own motion where it is ours), the
 //! reason must be reported on `control/status` or `robot/state`, and the documented recovery
 //! must bring the cell back to following. `plyfollow-sim faults` prints the table (the README
-//! keeps it); the `fault_matrix` test runs it and fails on any violation.
+//! keeps it); a test of `tests/tests/virtual_loop.rs` runs it on two seeds and fails on any
+//! violation.
 //!
 //! The bounds are written from the configuration, not measured: the time until the fault is
 //! detected (a watchdog, a validity, a timeout of the configuration, or one camera frame's

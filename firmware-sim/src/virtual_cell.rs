@@ -109,8 +109,9 @@ pub struct ModelTiming {
 }
 
 impl Default for ModelTiming {
-    /// About what the release node takes for the shipped ensemble on the development machine
-    /// (BENCHMARKS.md, "Perception"): 1 ms to preprocess, 3 ms for the three members.
+    /// 1 ms to preprocess, 3 ms for the three members: a little above what the wall-clock
+    /// demo measures from capture to estimate beyond the camera's delay (BENCHMARKS.md, "The
+    /// closed loop"; the ensemble alone, "Datasets and training").
     fn default() -> Self {
         ModelTiming {
             preprocess: Duration::from_millis(1),

@@ -10,7 +10,10 @@
 //!    a twist within the limits stays within them.
 //! 2. **Acceleration**: between two consecutive follow blocks on one connection, written at
 //!    `t₁` and `t₂` by the bridge's own clock, `|v₂ − v₁| ≤ a_lin·(t₂ − t₁)` and `|w₂ − w₁| ≤
-//!    a_ang·(t₂ − t₁)`; a connection starts from the zero twist at its first (mode-0) block.
+//!    a_ang·(t₂ − t₁)`; a connection starts from the zero twist at its first (mode-0) block,
+//!    and so does the mode-0 block written when the follower stopped taking blocks
+//!    ([`Guard::handle_follower_stalled`]: by then its watchdog has stopped the arm, or its
+//!    program does not run, whatever was written before).
 //!    A mode-0 block in between does not reset this reference: the follower executes it as
 //!    `speedl` to zero at the register-136/139 accelerations, so the robot slows down from
 //!    the last follow twist no faster than the limits allow and the next follow block, within
@@ -305,6 +308,9 @@ enum Motion {
     Following { expiry: Instant },
     /// The guard's own stop ramp.
     Ramping,
+    /// The follower stopped taking blocks: the mode-0 block is due at once, and the reference
+    /// of rule 2 is the zero twist at the stall.
+    RestDue,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -401,9 +407,8 @@ impl Guard {
     pub fn handle_follower_stalled(&mut self, now: Instant) {
         self.pending = None;
         if self.written.is_some() {
-            let due = Instant::from_micros(now.micros.saturating_sub(self.limits.step_us));
-            self.written = Some(Written { twist: [0; 6], at: due });
-            self.motion = Motion::Ramping;
+            self.written = Some(Written { twist: [0; 6], at: now });
+            self.motion = Motion::RestDue;
         }
     }
 
@@ -586,10 +591,12 @@ impl Guard {
         // it was judged against the last written block, which a further ramp step would move.
         match (self.pending.map(|p| p.write_at), self.motion) {
             (Some(at), Motion::Following { expiry }) => Some(at.min(expiry)),
+            (Some(_), Motion::RestDue) => Some(last.at),
             (Some(at), _) => Some(at),
             (None, Motion::Following { expiry }) => Some(expiry),
             (None, Motion::Ramping) => Some(Instant::from_micros(last.at.micros + self.limits.step_us)),
             (None, Motion::Rest) => None,
+            (None, Motion::RestDue) => Some(last.at),
         }
     }
 
@@ -599,6 +606,12 @@ impl Guard {
     pub fn poll_block(&mut self, now: Instant) -> Option<(GuardBlock, bool)> {
         self.drop_gone_holder(now);
         let last = self.written?;
+        // After a stall the mode-0 block goes first; the reference stays the zero twist at the
+        // stall (a command judged against it since is still due at its own time).
+        if self.motion == Motion::RestDue {
+            self.motion = Motion::Rest;
+            return Some((self.stop_block(), false));
+        }
         // The block in force runs out: unless the next one was due before that, stop at once.
         if let Motion::Following { expiry } = self.motion
             && now >= expiry
@@ -624,7 +637,7 @@ impl Guard {
             // It ran out before its write time: a block still in force ends as if it expired.
             match self.motion {
                 Motion::Following { .. } => return Some((self.expire(), true)),
-                Motion::Rest => return None,
+                Motion::Rest | Motion::RestDue => return None,
                 Motion::Ramping => {}
             }
         }
@@ -665,7 +678,7 @@ impl Guard {
 
     fn start_ramp(&mut self) {
         self.pending = None;
-        if self.written.is_some() && self.motion != Motion::Rest {
+        if self.written.is_some() && !matches!(self.motion, Motion::Rest | Motion::RestDue) {
             self.motion = Motion::Ramping;
         }
     }

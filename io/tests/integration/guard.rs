@@ -1,6 +1,6 @@
 //! The UR bridge's command guard under arbitrary, adversarial command streams: random values,
 //! bursts, stale and future stamps, foreign and alternating publishers, claims coming and going,
-//! lost links. Whatever arrives, every written block obeys the cell's limits, no moving block
+//! lost links, a follower that stops taking blocks. Whatever arrives, every written block obeys the cell's limits, no moving block
 //! stays in force longer than the validity bound, and once admissible commands stop the robot
 //! is commanded to rest within the guard's stated bound.
 
@@ -35,6 +35,8 @@ enum Ev {
     LinkLost,
     Connect,
     Shutdown,
+    /// The link saw the follower stop taking blocks.
+    FollowerStalled,
 }
 
 fn value() -> impl Strategy<Value = f64> {
@@ -79,6 +81,7 @@ fn ev() -> impl Strategy<Value = Ev> {
         1 => Just(Ev::LinkLost),
         1 => Just(Ev::Connect),
         1 => Just(Ev::Shutdown),
+        1 => Just(Ev::FollowerStalled),
     ]
 }
 
@@ -230,6 +233,21 @@ impl Harness {
             Ev::Shutdown => {
                 self.g.request_stop();
                 self.flush();
+            }
+            Ev::FollowerStalled => {
+                // The arm is at rest (the follower's watchdog) or not commanded at all: the
+                // blocks after it start from the zero twist, as on a new connection, with a
+                // mode-0 block written at once.
+                self.g.handle_follower_stalled(Instant::from_micros(self.now));
+                if self.connected {
+                    self.connections.push(std::mem::take(&mut self.written));
+                    self.flush();
+                    assert!(
+                        self.written.first().is_some_and(|w| w.block.mode == 0 && w.at == self.now),
+                        "a stall writes mode 0 at once: {:?}",
+                        self.written.first()
+                    );
+                }
             }
         }
     }

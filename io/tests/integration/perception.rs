@@ -329,3 +329,87 @@ async fn mask_hints_are_applied_and_a_frame_without_one_is_skipped() {
         .expect("the old good hint still applies to frame 13");
     assert_eq!(e.frame_seq, 13);
 }
+
+/// The node's state machine without its shell: frame bytes in, estimates out, on the caller's
+/// clock; each skip has its kind and words; the status window counts and measures what the
+/// caller told it.
+#[test]
+fn the_machine_alone_estimates_skips_with_reasons_and_reports_its_window() {
+    use plyfollow_io::estimator::{EnsembleEstimate, EstimatorError};
+    use plyfollow_io::perception::{Model, Perception, SkipKind};
+
+    /// The fixture ensemble, or its estimate made NaN.
+    struct MaybeNan(Estimator, bool);
+    impl Model for MaybeNan {
+        fn estimate(&mut self, input: &[f32]) -> Result<EnsembleEstimate, EstimatorError> {
+            let mut e = self.0.estimate_serial(input)?;
+            if self.1 {
+                e.value.rz = f64::NAN;
+            }
+            Ok(e)
+        }
+    }
+
+    let est = Estimator::load_dir(&fixtures().join("ensemble")).unwrap();
+    let options = PerceptionOptions {
+        preprocess: est.card().unwrap().preprocess.clone(),
+        status_period: Duration::from_millis(500),
+        ..PerceptionOptions::default()
+    };
+    let t0 = plyfollow_core::Instant::from_micros(1_000_000);
+    let mut m = Perception::new(options, "fixture".into(), est.members(), est.input_shape(), t0).unwrap();
+    let mut model = MaybeNan(est, false);
+    // The clock moves 300 µs between the machine's two readings (before and after preprocessing).
+    let mut ticks = 0u64;
+    let mut clock = || {
+        ticks += 1;
+        plyfollow_core::Instant::from_micros(t0.micros + 300 * ticks)
+    };
+
+    let good = frame_mm(1, 1000).encode().unwrap();
+    let e = m.frame(&good, &mut model, &mut clock).unwrap();
+    assert_eq!((e.seq, e.frame_seq, e.captured_stamp_us), (0, 1, STAMP0 + 33_333));
+    assert!(close(e.value.to_array(), ensemble(1.0).0, 1e-6), "{:?}", e.value);
+    assert_eq!(e.preprocess_us, 300);
+    m.published(&e, STAMP0 + 33_333 + 40_000);
+
+    let garbage = m.frame(b"not a depth frame", &mut model, &mut clock).unwrap_err();
+    assert_eq!(garbage.kind, SkipKind::Malformed, "{garbage}");
+    let other = DepthFrame {
+        width: W / 2,
+        pixels: DepthPixels::Millimetres(vec![1000; (W / 2 * H) as usize]),
+        ..frame_mm(2, 1000)
+    };
+    let size = m.frame(&other.encode().unwrap(), &mut model, &mut clock).unwrap_err();
+    assert_eq!(size.kind, SkipKind::Malformed);
+    assert!(size.message.contains("224×448") && size.message.contains("448×448"), "{size}");
+    model.1 = true;
+    let nan = m.frame(&frame_mm(3, 1000).encode().unwrap(), &mut model, &mut clock).unwrap_err();
+    assert_eq!(nan.kind, SkipKind::Failed);
+    assert!(nan.message.contains("frame 3") && nan.message.contains("not finite"), "{nan}");
+    model.1 = false;
+    let bad_mask = m.mask(b"{\"frame_seq\": 1}").unwrap_err();
+    assert_eq!(bad_mask.kind, SkipKind::BadMask);
+    let e = m.frame(&frame_mm(4, 1000).encode().unwrap(), &mut model, &mut clock).unwrap();
+    assert_eq!((e.seq, e.frame_seq), (1, 4), "the estimate's own sequence counts published ones");
+    m.published(&e, STAMP0 + 4 * 33_333 + 60_000);
+    m.arrived(6, 1);
+
+    assert_eq!(m.status_due().micros, t0.micros + 500_000);
+    let s = m.status(plyfollow_core::Instant::from_micros(t0.micros + 500_000), STAMP0 + 1);
+    let c = s.counters;
+    assert_eq!(
+        (c.received, c.dropped_busy, c.estimated, c.malformed, c.failed, c.bad_masks),
+        (6, 1, 2, 2, 1, 1)
+    );
+    assert_eq!(
+        (s.rate_hz, s.latency_ms.count, s.latency_ms.p50, s.latency_ms.max),
+        (4.0, 2, 40.0, 60.0)
+    );
+    assert!(
+        s.last_error.as_deref().is_some_and(|e| e.starts_with("bad mask hint")),
+        "{:?}",
+        s.last_error
+    );
+    assert_eq!(m.status_due().micros, t0.micros + 1_000_000, "the next window starts");
+}
