@@ -544,7 +544,7 @@ pub fn run_virtual_demo(opts: crate::virtual_cell::VirtualOptions, out: &Path) -
     let wall = started.elapsed().as_secs_f64();
     let summary = report(cell.record(), &scenario, &estimator, reference, out)?;
     println!(
-        "virtual time: {end_s:.1} s in {wall:.2} s of wall time ({:.0}× real time); replay: --virtual-time --seed {}",
+        "virtual time: {end_s:.1} s in {wall:.2} s of wall time ({:.1}× real time); replay: --virtual-time --seed {}",
         end_s / wall.max(1e-9),
         cell.seed()
     );

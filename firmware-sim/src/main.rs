@@ -156,7 +156,7 @@ struct DemoArgs {
     quiet: bool,
     /// Run in virtual time, deterministic and faster than real time: the nodes' state machines
     /// on one virtual clock, joined by a seeded transport instead of Zenoh and Modbus TCP
-    /// (truth stand-in only).
+    /// (either estimator; perception's time per frame is modelled).
     #[arg(long)]
     virtual_time: bool,
     /// The seed of the virtual transport and the stand-in's noise (with --virtual-time).
