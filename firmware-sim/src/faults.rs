@@ -363,8 +363,45 @@ pub struct MatrixOptions {
     pub model: Option<PathBuf>,
 }
 
-fn norm3(v: &[f64]) -> f64 {
+/// The norm of a twist's first three components (its linear or, from index 3, angular part).
+pub(crate) fn norm3(v: &[f64]) -> f64 {
     (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
+}
+
+/// How the arm stopped, from the controller's cycle-by-cycle TCP twist.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Stop {
+    /// When it came to rest for good, s (`None`: it still moves at the trace's end).
+    pub rest_at: Option<f64>,
+    /// Its top linear speed, m/s: where the deceleration began.
+    pub top_speed: f64,
+    /// Its top rate of turn, rad/s.
+    pub top_rate: f64,
+    /// The largest linear and angular acceleration on the way, m/s² and rad/s².
+    pub accel: (f64, f64),
+}
+
+/// The stop in `trace` ([`VirtualCell::robot_trace`]) from `from_s` on.
+pub fn stop_of(trace: &[(f64, [f64; 6])], from_s: f64) -> Stop {
+    let trace = &trace[trace.partition_point(|s| s.0 < from_s)..];
+    let moving = |t: &[f64; 6]| norm3(&t[..3]) > 1e-6 || norm3(&t[3..]) > 1e-6;
+    let rest_at = match trace.iter().rposition(|s| moving(&s.1)) {
+        None => Some(from_s),
+        Some(i) => trace.get(i + 1).map(|s| s.0),
+    };
+    let (mut lin, mut ang) = (0.0f64, 0.0f64);
+    for w in trace.windows(2) {
+        let dt = w[1].0 - w[0].0;
+        let d: [f64; 6] = core::array::from_fn(|i| w[1].1[i] - w[0].1[i]);
+        lin = lin.max(norm3(&d[..3]) / dt);
+        ang = ang.max(norm3(&d[3..]) / dt);
+    }
+    Stop {
+        rest_at,
+        top_speed: trace.iter().map(|s| norm3(&s.1[..3])).fold(0.0, f64::max),
+        top_rate: trace.iter().map(|s| norm3(&s.1[3..])).fold(0.0, f64::max),
+        accel: (lin, ang),
+    }
 }
 
 /// The detection term of the bound, s.
@@ -452,21 +489,12 @@ pub fn episode(cell: &mut VirtualCell, case: &Case, seed: u64) -> Result<Outcome
 
     // The stop.
     let l = cell.config.config.core.limits;
-    let trace: Vec<(f64, [f64; 6])> = cell.robot_trace().iter().filter(|s| s.0 >= at).copied().collect();
-    let moving = |t: &[f64; 6]| norm3(&t[..3]) > 1e-6 || norm3(&t[3..]) > 1e-6;
-    let rest_at = match trace.iter().rposition(|s| moving(&s.1)) {
-        None => Some(at),
-        Some(i) => trace.get(i + 1).map(|s| s.0),
-    };
-    let top_speed = trace.iter().map(|s| norm3(&s.1[..3])).fold(0.0, f64::max);
-    let top_rate = trace.iter().map(|s| norm3(&s.1[3..])).fold(0.0, f64::max);
-    let (mut lin, mut ang) = (0.0f64, 0.0f64);
-    for w in trace.windows(2) {
-        let dt = w[1].0 - w[0].0;
-        let d: [f64; 6] = core::array::from_fn(|i| w[1].1[i] - w[0].1[i]);
-        lin = lin.max(norm3(&d[..3]) / dt);
-        ang = ang.max(norm3(&d[3..]) / dt);
-    }
+    let Stop {
+        rest_at,
+        top_speed,
+        top_rate,
+        accel: (lin, ang),
+    } = stop_of(cell.robot_trace(), at);
     let bound_s = detect_s(cell, case.detect).map(|d| d + top_speed / l.linear_acceleration + top_rate / l.angular_acceleration + MARGIN_S);
     let stop_s = if case.detect == Detect::NoStop {
         None

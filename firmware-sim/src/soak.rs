@@ -15,8 +15,9 @@
 //!   limits ([`faults::block_accel`]).
 //!
 //! Each fault is one [`faults::episode`]: at rest within its bound, its reason reported, and
-//! recovery. Perception's frame and model faults need rendered frames and the CNN, far slower
-//! than real time on this machine's CPU: they are the fault matrix's, not the soak's.
+//! recovery. Perception's frame and model faults need rendered frames and the CNN, which run
+//! at about real time instead of hundreds of times faster: they are the fault matrix's, not the
+//! soak's.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -245,7 +246,7 @@ impl Invariants {
         if t.mode == Mode::Following {
             self.following += 1;
         }
-        let n = |v: &[f64]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+        let n = faults::norm3;
         let (v, w) = (n(&t.command[..3]), n(&t.command[3..]));
         if v > self.speed + 1e-9 || w > self.angular_speed + 1e-9 {
             self.violate(format!("{:.3} s: command {:?} beyond the speed limits", t.t_s, t.command));

@@ -114,28 +114,12 @@ fn follow_into_the_step_back(c: &mut VirtualCell) -> f64 {
     speed
 }
 
-fn norm3(v: &[f64]) -> f64 {
-    (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
-}
-
-/// From `from_s` on: when the controller's TCP came to rest for good (s), its top linear speed
-/// (m/s: where the deceleration began), and the largest linear and angular acceleration on the
-/// way (m/s², rad/s²), from its cycle-by-cycle twist.
+/// From `from_s` on: when the controller's TCP came to rest for good (s; infinite if it still
+/// moves), its top linear speed (m/s), and the largest linear and angular acceleration on the
+/// way (m/s², rad/s²).
 fn stop_of(c: &VirtualCell, from_s: f64) -> (f64, f64, f64, f64) {
-    let t: Vec<_> = c.robot_trace().iter().filter(|s| s.0 >= from_s).collect();
-    let rest = t
-        .iter()
-        .rposition(|s| norm3(&s.1[..3]) > 1e-6 || norm3(&s.1[3..]) > 1e-6)
-        .map_or(from_s, |i| t.get(i + 1).map_or(f64::INFINITY, |s| s.0));
-    let top = t.iter().map(|s| norm3(&s.1[..3])).fold(0.0, f64::max);
-    let (mut lin, mut ang) = (0.0f64, 0.0f64);
-    for w in t.windows(2) {
-        let dt = w[1].0 - w[0].0;
-        let d: Vec<f64> = (0..6).map(|i| w[1].1[i] - w[0].1[i]).collect();
-        lin = lin.max(norm3(&d[..3]) / dt);
-        ang = ang.max(norm3(&d[3..]) / dt);
-    }
-    (rest, top, lin, ang)
+    let s = plyfollow_sim::faults::stop_of(c.robot_trace(), from_s);
+    (s.rest_at.unwrap_or(f64::INFINITY), s.top_speed, s.accel.0, s.accel.1)
 }
 
 #[test]
