@@ -222,6 +222,18 @@ impl Topic {
     /// Every key the recorder reads.
     pub const ALL: [Topic; 5] = [Topic::Truth, Topic::Estimate, Topic::Command, Topic::Status, Topic::RobotState];
 
+    /// The key's tail (the key without `plyfollow/<cell>/`).
+    pub fn tail(self) -> &'static str {
+        match self {
+            Topic::Truth => "sim/truth",
+            Topic::Estimate => "perception/estimate",
+            Topic::Command => "control/command",
+            Topic::Status => "control/status",
+            Topic::RobotState => "robot/state",
+            Topic::Depth => "camera/depth",
+        }
+    }
+
     /// The key in the cell `keys`.
     pub fn key(self, keys: &Keys) -> String {
         match self {

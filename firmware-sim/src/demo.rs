@@ -405,6 +405,9 @@ pub enum DemoError {
     /// The plot failed.
     #[error(transparent)]
     Plot(#[from] PlotError),
+    /// The recording could not be written.
+    #[error("the recording")]
+    Record(#[source] Box<plyfollow_io::record::RecordError>),
     /// The output folder could not be written.
     #[error("writing {path}")]
     Write {
@@ -525,7 +528,9 @@ fn report(record: &Record, scenario: &str, estimator: &str, reference: Deformati
 /// The demo in virtual time ([`VirtualCell`](crate::virtual_cell::VirtualCell)): the same
 /// scenario, operator, summary and plot, as fast as the machine goes, the same on every run of a
 /// seed. Prints how much faster than real time it ran.
-pub fn run_virtual_demo(opts: crate::virtual_cell::VirtualOptions, out: &Path) -> Result<Summary, DemoError> {
+/// With `record`, every message of the run goes into that MCAP file too (as `plyfollow record`
+/// writes one; `plyfollow replay --offline` reads it).
+pub fn run_virtual_demo(opts: crate::virtual_cell::VirtualOptions, out: &Path, record: Option<&Path>) -> Result<Summary, DemoError> {
     std::fs::create_dir_all(out).map_err(|source| DemoError::Write {
         path: out.to_owned(),
         source,
@@ -536,11 +541,23 @@ pub fn run_virtual_demo(opts: crate::virtual_cell::VirtualOptions, out: &Path) -
     let scenario = cell.sim.config.scenario.clone();
     let reference = cell.config.config.core.reference;
     let end_s = cell.scenario_s + 0.5;
+    if let Some(path) = record {
+        cell.record_to(path).map_err(|e| DemoError::Record(Box::new(e)))?;
+    }
     let enabled = cell.enable(5.0)?;
     if !enabled {
         tracing::warn!("the control node did not start following within 5 s of virtual time");
     }
     cell.run_until(end_s)?;
+    if let Some(r) = cell.finish_recording() {
+        let r = r.map_err(|e| DemoError::Record(Box::new(e)))?;
+        println!(
+            "recording: {} ({} messages, {:.1} MB)",
+            r.path.display(),
+            r.total(),
+            r.bytes as f64 / 1e6
+        );
+    }
     let wall = started.elapsed().as_secs_f64();
     let summary = report(cell.record(), &scenario, &estimator, reference, out)?;
     println!(

@@ -162,6 +162,10 @@ struct DemoArgs {
     /// The seed of the virtual transport and the stand-in's noise (with --virtual-time).
     #[arg(long, default_value_t = 1, requires = "virtual_time")]
     seed: u64,
+    /// Record every message of the run into this MCAP file (with --virtual-time; a wall-clock
+    /// cell is recorded by `plyfollow record` beside it).
+    #[arg(long, value_name = "FILE.mcap", requires = "virtual_time")]
+    record: Option<PathBuf>,
     #[command(flatten)]
     zenoh: ZenohArgs,
 }
@@ -407,6 +411,7 @@ fn run_demo(args: DemoArgs) -> Result<()> {
         quiet,
         virtual_time,
         seed,
+        record,
         zenoh,
     } = args;
     for (flag, v) in [
@@ -433,7 +438,7 @@ fn run_demo(args: DemoArgs) -> Result<()> {
             estimator,
             ..VirtualOptions::new(config, seed)
         };
-        demo::run_virtual_demo(opts, &out)?;
+        demo::run_virtual_demo(opts, &out, record.as_deref())?;
         return Ok(());
     }
     let opts = CellOptions {

@@ -314,6 +314,8 @@ pub struct VirtualCell {
     connection: Option<u64>,
     request_timeout_us: u64,
     record: Record,
+    /// Every message published, into an MCAP recording (`record_to`).
+    mcap: Option<plyfollow_io::record::McapSink<std::io::BufWriter<std::fs::File>>>,
     /// Commands the control loop produced (published or not).
     commands_produced: u64,
     /// The controller's TCP twist after every cycle: (virtual s, twist in base).
@@ -517,6 +519,7 @@ impl VirtualCell {
             connection: None,
             request_timeout_us,
             record,
+            mcap: None,
             commands_produced: 0,
             trace: Vec::new(),
             bridge_dead: false,
@@ -626,7 +629,38 @@ impl VirtualCell {
 
     /// Sends an operator command (over the transport, like `control/operator`).
     pub fn operator(&mut self, cmd: OperatorCommand) {
+        if self.mcap.is_some()
+            && let Ok(bytes) = serde_json::to_vec(&cmd)
+        {
+            self.record_mcap("control/operator", &bytes);
+        }
         self.send(Node::Control, Payload::Operator(cmd));
+    }
+
+    /// Records every message published from now on into `path` (an MCAP recording, as
+    /// `plyfollow record` writes one, stamped with the virtual wall clock).
+    pub fn record_to(&mut self, path: &std::path::Path) -> Result<(), plyfollow_io::record::RecordError> {
+        let options = plyfollow_io::record::RecordOptions {
+            cell: self.config.config.cell.clone(),
+            ..plyfollow_io::record::RecordOptions::default()
+        };
+        self.mcap = Some(plyfollow_io::record::McapSink::create(path, &options)?);
+        Ok(())
+    }
+
+    /// Completes the recording started by [`VirtualCell::record_to`] (none: `None`).
+    pub fn finish_recording(&mut self) -> Option<Result<plyfollow_io::record::RecordReport, plyfollow_io::record::RecordError>> {
+        self.mcap.take().map(plyfollow_io::record::McapSink::finish)
+    }
+
+    fn record_mcap(&mut self, tail: &str, bytes: &[u8]) {
+        let ns = self.wall_us() * 1000;
+        if let Some(sink) = self.mcap.as_mut()
+            && let Err(e) = sink.write(tail, bytes, ns, ns)
+        {
+            tracing::warn!("virtual cell: recording stopped: {}", plyfollow_io::error_report(&e));
+            self.mcap = None;
+        }
     }
 
     /// Sends `enable` every 0.2 s until the core leaves Disabled (by `control/status`), for at
@@ -701,6 +735,7 @@ impl VirtualCell {
     fn publish(&mut self, topic: Topic, bytes: Vec<u8>) {
         let now = self.wall_us();
         self.record.observe(topic, &bytes, now);
+        self.record_mcap(topic.tail(), &bytes);
         let to = match topic {
             Topic::Truth if matches!(self.perceiver, Perceiver::Truth(_)) => Some(Node::Perception),
             Topic::Depth => Some(Node::Perception),

@@ -9,6 +9,8 @@
 //! | `cell` | the cell name: Zenoh keys live under `plyfollow/<cell>` |
 //! | `[ur]` | the UR controller's Modbus TCP address, the poll rate, timeouts |
 //! | `[perception]` | the model folder, the camera's frame size, mask hints |
+//! | `[camera]` | a ROS 2 depth camera's topic on Zenoh, republished as `camera/depth` (absent: no camera source) |
+//! | `[record]` | what `plyfollow record` and `run --record` write: chunk size, queue, compression |
 //! | `[control]` | the control node: status rate, command validity |
 //! | `[core]` | every parameter of the control core (`plyfollow_core::Params`), including the tick period `control_period_us` (the control rate) |
 //! | `[sim]` | the simulated cell (`plyfollow-sim`); plyfollow itself does not read it — `plyfollow-sim` checks it |
@@ -36,6 +38,11 @@ pub struct Config {
     pub perception: PerceptionSection,
     /// The control node.
     pub control: ControlSection,
+    /// The camera source (a ROS 2 driver's depth topic); absent: none.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub camera: Option<CameraSection>,
+    /// Recordings.
+    pub record: RecordSection,
     /// The control core's parameters.
     pub core: Params,
     /// The simulator's tables, read by `plyfollow-sim` (opaque here).
@@ -50,6 +57,8 @@ impl Default for Config {
             ur: UrSection::default(),
             perception: PerceptionSection::default(),
             control: ControlSection::default(),
+            camera: None,
+            record: RecordSection::default(),
             core: Params::default(),
             sim: None,
         }
@@ -116,6 +125,71 @@ impl Default for PerceptionSection {
             mask_max_age_frames: 2,
             min_valid_fraction: 0.2,
             status_hz: 1.0,
+        }
+    }
+}
+
+/// `[camera]`: a ROS 2 depth camera driver's topic, reached over Zenoh (docs/design.md §4.4).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CameraSection {
+    /// The driver's depth image topic (`sensor_msgs/msg/Image`, 16UC1 mm or 32FC1 m), a fully
+    /// qualified ROS 2 name.
+    pub topic: String,
+    /// Its `sensor_msgs/msg/CameraInfo` topic; empty: the image topic's sibling `camera_info`.
+    pub camera_info_topic: String,
+    /// How ROS 2 reaches Zenoh: `bridge` (zenoh-bridge-ros2dds: the key is the topic name) or
+    /// `rmw_zenoh` (`<domain_id>/<topic>/<type>/<hash>`).
+    pub key_form: crate::ros::KeyForm,
+    /// The ROS 2 domain (`ROS_DOMAIN_ID`), for `rmw_zenoh` keys.
+    pub domain_id: u32,
+    /// Refuse frames until a `CameraInfo` matching the model card's `[camera]` arrived.
+    pub require_camera_info: bool,
+    /// Largest relative difference of fx, fy from the model card's camera.
+    pub focal_tolerance: f64,
+    /// Largest difference of cx, cy from the model card's camera, pixels.
+    pub principal_tolerance_px: f64,
+    /// A `header.stamp` further than this ahead of the edge PC's clock is refused, ms.
+    pub max_future_ms: f64,
+    /// `camera/status` messages per second.
+    pub status_hz: f64,
+}
+
+impl Default for CameraSection {
+    fn default() -> Self {
+        CameraSection {
+            topic: "/camera/depth/image_raw".to_owned(),
+            camera_info_topic: String::new(),
+            key_form: crate::ros::KeyForm::Bridge,
+            domain_id: 0,
+            require_camera_info: true,
+            focal_tolerance: 0.02,
+            principal_tolerance_px: 4.0,
+            max_future_ms: 100.0,
+            status_hz: 1.0,
+        }
+    }
+}
+
+/// `[record]`: recordings (`plyfollow record`, `plyfollow run --record`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RecordSection {
+    /// Uncompressed bytes per MCAP chunk. A crash loses at most the chunk being filled.
+    pub chunk_kib: u64,
+    /// zstd level of the chunks (1–19; 0: uncompressed).
+    pub zstd_level: i32,
+    /// Messages waiting for the writer; beyond this a message is dropped and counted (the cell
+    /// is never slowed down by the recorder).
+    pub queue: usize,
+}
+
+impl Default for RecordSection {
+    fn default() -> Self {
+        RecordSection {
+            chunk_kib: 4096,
+            zstd_level: 3,
+            queue: 256,
         }
     }
 }
@@ -246,6 +320,30 @@ impl Loaded {
         }
     }
 
+    /// The camera source's options from `[camera]` and the model card's camera (`None` when the
+    /// file has no `[camera]`).
+    pub fn camera_options(&self, card: Option<&crate::estimator::ModelCard>) -> Option<crate::camera::CameraOptions> {
+        let c = self.config.camera.as_ref()?;
+        let info_topic = if c.camera_info_topic.is_empty() {
+            crate::ros::topic::camera_info_topic(&c.topic).ok()?
+        } else {
+            c.camera_info_topic.clone()
+        };
+        Some(crate::camera::CameraOptions {
+            image_key: crate::ros::ros_key(c.key_form, &c.topic, crate::ros::IMAGE_TYPE, c.domain_id).ok()?,
+            camera_info_key: crate::ros::ros_key(c.key_form, &info_topic, crate::ros::CAMERA_INFO_TYPE, c.domain_id).ok()?,
+            rules: crate::camera::SourceRules {
+                expected: card.and_then(|c| c.camera),
+                frame_size: self.config.perception.frame_size.map(|[w, h]| (w, h)),
+                require_camera_info: c.require_camera_info,
+                focal_tolerance: c.focal_tolerance,
+                principal_tolerance_px: c.principal_tolerance_px,
+                max_future_us: (c.max_future_ms * 1e3) as u64,
+            },
+            status_period: Duration::from_secs_f64(1.0 / c.status_hz),
+        })
+    }
+
     /// The status period of `[perception]`.
     pub fn perception_status_period(&self) -> Duration {
         Duration::from_secs_f64(1.0 / self.config.perception.status_hz)
@@ -332,6 +430,52 @@ impl Config {
         }
         if !(p.status_hz.is_finite() && p.status_hz > 0.0 && p.status_hz <= 100.0) {
             return Err(invalid("perception.status_hz", format!("{} must be in (0, 100] Hz", p.status_hz)));
+        }
+        if let Some(cam) = &self.camera {
+            crate::ros::topic::check_topic(&cam.topic).map_err(|e| invalid("camera.topic", e.to_string()))?;
+            if !cam.camera_info_topic.is_empty() {
+                crate::ros::topic::check_topic(&cam.camera_info_topic).map_err(|e| invalid("camera.camera_info_topic", e.to_string()))?;
+            }
+            if cam.domain_id > 232 {
+                return Err(invalid(
+                    "camera.domain_id",
+                    format!("{} must be in 0..=232 (ROS_DOMAIN_ID)", cam.domain_id),
+                ));
+            }
+            if !(cam.focal_tolerance.is_finite() && (0.0..=0.5).contains(&cam.focal_tolerance)) {
+                return Err(invalid(
+                    "camera.focal_tolerance",
+                    format!("{} must be in [0, 0.5]", cam.focal_tolerance),
+                ));
+            }
+            if !(cam.principal_tolerance_px.is_finite() && (0.0..=100.0).contains(&cam.principal_tolerance_px)) {
+                return Err(invalid(
+                    "camera.principal_tolerance_px",
+                    format!("{} must be in [0, 100] pixels", cam.principal_tolerance_px),
+                ));
+            }
+            if !(cam.max_future_ms.is_finite() && (0.0..=10_000.0).contains(&cam.max_future_ms)) {
+                return Err(invalid(
+                    "camera.max_future_ms",
+                    format!("{} must be in [0, 10000] ms", cam.max_future_ms),
+                ));
+            }
+            if !(cam.status_hz.is_finite() && cam.status_hz > 0.0 && cam.status_hz <= 100.0) {
+                return Err(invalid("camera.status_hz", format!("{} must be in (0, 100] Hz", cam.status_hz)));
+            }
+        }
+        let r = &self.record;
+        if !(16..=262_144).contains(&r.chunk_kib) {
+            return Err(invalid("record.chunk_kib", format!("{} must be in 16..=262144 KiB", r.chunk_kib)));
+        }
+        if !(0..=19).contains(&r.zstd_level) {
+            return Err(invalid(
+                "record.zstd_level",
+                format!("{} must be in 0..=19 (0: uncompressed)", r.zstd_level),
+            ));
+        }
+        if !(1..=65_536).contains(&r.queue) {
+            return Err(invalid("record.queue", format!("{} must be in 1..=65536 messages", r.queue)));
         }
         let c = &self.control;
         if !(c.status_hz.is_finite() && c.status_hz > 0.0 && c.status_hz <= 1000.0) {

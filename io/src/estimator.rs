@@ -200,6 +200,41 @@ pub struct ModelCard {
     /// Measured test errors (free-form tables of numbers).
     #[serde(default)]
     pub test_errors: Option<toml::Table>,
+    /// The camera the training frames were taken with: a camera source refuses a camera whose
+    /// `CameraInfo` differs (size, intrinsics).
+    #[serde(default)]
+    pub camera: Option<CameraCard>,
+}
+
+/// `[camera]` of a model card: the depth camera's image size and pinhole intrinsics (pixels).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraCard {
+    /// Image width, pixels.
+    pub width: u32,
+    /// Image height, pixels.
+    pub height: u32,
+    /// Focal length along x, pixels.
+    pub fx: f64,
+    /// Focal length along y, pixels.
+    pub fy: f64,
+    /// Principal point x, pixels.
+    pub cx: f64,
+    /// Principal point y, pixels.
+    pub cy: f64,
+}
+
+impl ModelCard {
+    /// Reads `DIR/model.toml` (parsed, not yet checked against the members: [`Estimator::load_dir`]
+    /// does that).
+    pub fn read(dir: &Path) -> Result<ModelCard, EstimatorError> {
+        let card_path = dir.join("model.toml");
+        let text = std::fs::read_to_string(&card_path).map_err(|source| EstimatorError::Io {
+            path: card_path.clone(),
+            source,
+        })?;
+        toml::from_str(&text).map_err(|source| EstimatorError::Card { path: card_path, source })
+    }
 }
 
 /// One frame's estimate.
@@ -443,14 +478,7 @@ impl Estimator {
     pub fn load_dir(dir: &Path) -> Result<Estimator, EstimatorError> {
         cpu_tuning();
         let card_path = dir.join("model.toml");
-        let text = std::fs::read_to_string(&card_path).map_err(|source| EstimatorError::Io {
-            path: card_path.clone(),
-            source,
-        })?;
-        let card: ModelCard = toml::from_str(&text).map_err(|source| EstimatorError::Card {
-            path: card_path.clone(),
-            source,
-        })?;
+        let card = ModelCard::read(dir)?;
         let value = |field, problem: String| EstimatorError::CardValue {
             path: card_path.clone(),
             field,

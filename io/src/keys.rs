@@ -62,6 +62,10 @@ impl Keys {
     pub fn camera_depth(&self) -> String {
         self.key("camera/depth")
     }
+    /// The camera source's status (`CameraStatus` JSON).
+    pub fn camera_status(&self) -> String {
+        self.key("camera/status")
+    }
     /// Segmentation hints (`MaskHint` JSON).
     pub fn camera_mask(&self) -> String {
         self.key("camera/mask")

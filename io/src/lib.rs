@@ -8,6 +8,7 @@
 //! Everything that crosses a process boundary is defined here once, so the simulator, the nodes
 //! and outside tools agree on it (docs/design.md §4).
 
+pub mod camera;
 pub mod certs;
 pub mod clock;
 pub mod config;
@@ -15,9 +16,14 @@ pub mod control;
 pub mod depth_png;
 pub mod estimator;
 pub mod keys;
+pub mod live_view;
 pub mod logs;
 pub mod msg;
 pub mod perception;
+pub mod plot;
+pub mod record;
+pub mod replay;
+pub mod ros;
 pub mod sched;
 pub mod ur;
 pub mod util;

@@ -1,18 +1,20 @@
 #!/usr/bin/env bash
-# Creates (or reuses) a virtual environment with PyPI's eclipse-zenoh 1.10.2, the Zenoh Python
-# client, under target/ (so `cargo clean` removes it). Prints its python path last.
+# Creates (or reuses) a virtual environment with the independent implementations the tests use
+# (tests/python/requirements.txt: PyPI's eclipse-zenoh, rosbags, mcap), under target/ (so
+# `cargo clean` removes it). Prints its python path last.
 #
 #   PLYFOLLOW_ZENOH_VENV   where it lives (default target/zenoh-python-venv)
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
 venv="${PLYFOLLOW_ZENOH_VENV:-$root/target/zenoh-python-venv}"
-want="eclipse-zenoh==1.10.2"
-have="$("$venv/bin/python" -m pip show eclipse-zenoh 2>/dev/null || true)"
-if grep -qx "Version: 1.10.2" <<<"$have"; then
-    echo "setup.sh: $venv has $want" >&2
+req="$root/tests/python/requirements.txt"
+stamp="$venv/.requirements"
+if [[ -x "$venv/bin/python" ]] && cmp -s "$req" "$stamp"; then
+    echo "setup.sh: $venv has tests/python/requirements.txt" >&2
 else
-    echo "setup.sh: installing $want into $venv (about 40 s)" >&2
+    echo "setup.sh: installing tests/python/requirements.txt into $venv (about a minute)" >&2
     python3 -m venv "$venv"
-    "$venv/bin/python" -m pip install --disable-pip-version-check -q "$want" >&2
+    "$venv/bin/python" -m pip install --disable-pip-version-check -q -r "$req" >&2
+    cp "$req" "$stamp"
 fi
 echo "$venv/bin/python"

@@ -1,5 +1,6 @@
 //! Message codecs (docs/design.md §4).
 
+pub mod camera;
 pub mod control;
 pub mod depth;
 pub mod estimate;

@@ -104,6 +104,7 @@ fn key_tails(keys: &Keys) -> Vec<(&'static str, String)> {
     let all = [
         ("camera_depth", keys.camera_depth()),
         ("camera_mask", keys.camera_mask()),
+        ("camera_status", keys.camera_status()),
         ("perception_estimate", keys.perception_estimate()),
         ("perception_status", keys.perception_status()),
         ("robot_state", keys.robot_state()),
@@ -499,6 +500,15 @@ fn messages() -> Vec<(&'static str, serde_json::Value)> {
         scenario: "stand_still".to_owned(),
     };
     let operator = OperatorCommand::SetReference { reference: d };
+    let camera = plyfollow_io::msg::camera::CameraStatus {
+        stamp_us: 0,
+        image_key: String::new(),
+        rate_hz: 0.0,
+        age_ms: Stats::default(),
+        camera_info_ok: Some(true),
+        counters: plyfollow_io::msg::camera::CameraCounters::default(),
+        last_error: Some(String::new()),
+    };
     vec![
         ("TwistCommand", serde_json::to_value(twist).unwrap()),
         ("ControlStatus", serde_json::to_value(status).unwrap()),
@@ -508,6 +518,7 @@ fn messages() -> Vec<(&'static str, serde_json::Value)> {
         ("PerceptionStatus", serde_json::to_value(perception).unwrap()),
         ("RobotState", serde_json::to_value(robot).unwrap()),
         ("SimTruth", serde_json::to_value(truth).unwrap()),
+        ("CameraStatus", serde_json::to_value(camera).unwrap()),
     ]
 }
 

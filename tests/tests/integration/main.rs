@@ -8,6 +8,8 @@ mod acquire;
 mod cli_run;
 mod dataset_tools;
 mod design_doc;
+mod recording;
+mod ros_interop;
 mod security_nodes;
 mod ur_bridge;
 mod ur_check;

@@ -5,7 +5,10 @@
 //! plyfollow estimate --onnx FILE --input-shape 1,1,224,224 --raw INPUT.npy
 //! plyfollow bench estimator --model DIR                member and ensemble latency
 //! plyfollow perception --model DIR                     the perception node on Zenoh
-//! plyfollow run --config FILE [--nodes perception,control,ur]   the nodes of a cell
+//! plyfollow run --config FILE [--nodes camera,perception,control,ur] [--record DIR]
+//! plyfollow record --out FILE.mcap [--cell NAME]       every key of a cell into MCAP
+//! plyfollow replay FILE.mcap [--fast] | --offline FILE.mcap   a recording or a ROS 2 bag
+//! plyfollow estimate --bag FILE.mcap [--topic T]       every depth image of a bag
 //! plyfollow config check FILE                          check a configuration, start nothing
 //! plyfollow monitor [--cell NAME]                      the live state of a cell
 //! plyfollow operator enable|disable|stop|reset|set-reference …
@@ -22,6 +25,9 @@ mod model;
 mod monitor;
 mod operator;
 mod perception;
+mod progress;
+mod record;
+mod replay;
 mod run;
 mod ur_cmd;
 
@@ -47,6 +53,10 @@ enum Command {
     Perception(perception::Args),
     /// Runs the nodes of a cell (all by default), each its own Zenoh participant, until Ctrl-C or SIGTERM.
     Run(run::Args),
+    /// Records every key of a cell into an MCAP file (depth as foxglove.RawImage, JSON with schemas).
+    Record(record::Args),
+    /// Replays a recording (or a ROS 2 bag's depth images) into a cell, or offline through perception and the core.
+    Replay(replay::Args),
     /// Configuration files.
     #[command(subcommand)]
     Config(config_cmd::ConfigCmd),
@@ -70,13 +80,15 @@ fn runtime(workers: usize) -> anyhow::Result<tokio::runtime::Runtime> {
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
-    let nodes = matches!(cli.command, Command::Run(_) | Command::Perception(_));
+    let nodes = matches!(cli.command, Command::Run(_) | Command::Perception(_) | Command::Record(_));
     plyfollow_io::logs::init(if nodes { LogDefault::Node } else { LogDefault::Tool });
     let result = match cli.command {
         Command::Estimate(args) => estimate::run(args),
         Command::Bench(b) => bench::run(b),
         Command::Perception(args) => perception::run(args),
         Command::Run(args) => run::run(args),
+        Command::Record(args) => record::run(args),
+        Command::Replay(args) => replay::run(args),
         Command::Config(c) => config_cmd::run(c),
         Command::Monitor(args) => monitor::run(args),
         Command::Operator(args) => operator::run(args),

@@ -22,6 +22,15 @@ pub struct Args {
     /// Refreshes per second.
     #[arg(long, default_value_t = 5.0)]
     rate: f64,
+    /// Also serve the cell to Foxglove over its WebSocket protocol on ADDR (read-only; default
+    /// 127.0.0.1:8765, only this computer: give 0.0.0.0:8765 to serve the network). Open
+    /// config/foxglove/plyfollow.json in Foxglove for the panels.
+    #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = "127.0.0.1:8765")]
+    foxglove: Option<String>,
+    /// The cell configuration, for the live view's reference and envelope (default: the core's
+    /// defaults).
+    #[arg(long, value_name = "FILE")]
+    config: Option<std::path::PathBuf>,
     #[command(flatten)]
     zenoh: ZenohArgs,
 }
@@ -260,9 +269,31 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     {
         anyhow::bail!("--once {s}: must be zero or more seconds");
     }
+    let foxglove = match &args.foxglove {
+        Some(addr) => {
+            let (host, port) = addr
+                .rsplit_once(':')
+                .and_then(|(h, p)| Some((h.to_owned(), p.parse::<u16>().ok()?)))
+                .ok_or_else(|| anyhow::anyhow!("--foxglove {addr}: expected HOST:PORT, e.g. 127.0.0.1:8765"))?;
+            let core = match &args.config {
+                Some(p) => plyfollow_io::config::Config::load(p)?.config.core,
+                None => plyfollow_core::Params::default(),
+            };
+            Some((host, port, core))
+        }
+        None => None,
+    };
     let rt = crate::runtime(1)?;
     rt.block_on(async move {
         let session = args.zenoh.open().await?;
+        let live = match foxglove {
+            Some((host, port, core)) => {
+                let v = plyfollow_io::live_view::LiveView::start(&session, &keys, &host, port, core.reference, core.envelope).await?;
+                eprintln!("Foxglove: ws://{host}:{} (read-only)", v.port());
+                Some(v)
+            }
+            None => None,
+        };
         let view = Arc::new(Mutex::new(View::default()));
         let mut subs = Vec::new();
         macro_rules! sub {
@@ -353,6 +384,9 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             }
         }
         drop(subs);
+        if let Some(v) = live {
+            v.stop().await;
+        }
         let _ = session.close().await;
         Ok(ExitCode::SUCCESS)
     })

@@ -1,15 +1,18 @@
-//! `plyfollow run --config FILE [--nodes perception,control,ur]`: the chosen nodes in one
-//! process, each its own Zenoh participant; Ctrl-C or SIGTERM stops them, the robot commanded to
-//! zero first.
+//! `plyfollow run --config FILE [--nodes camera,perception,control,ur] [--record DIR]`: the chosen
+//! nodes in one process, each its own Zenoh participant, and optionally a recording of the whole
+//! cell; Ctrl-C or SIGTERM stops them, the robot commanded to zero first, the recording completed
+//! last.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
 
 use anyhow::Context;
+use plyfollow_io::camera::CameraNode;
 use plyfollow_io::config::Config;
 use plyfollow_io::control::ControlNode;
 use plyfollow_io::estimator::Estimator;
+use plyfollow_io::record::{RecordOptions, Recorder};
 use plyfollow_io::ur::UrBridge;
 use plyfollow_io::{PerceptionNode, ZenohArgs};
 use tracing::info;
@@ -17,6 +20,8 @@ use tracing::info;
 /// A node `plyfollow run` can start.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Node {
+    /// A ROS 2 depth camera's topic → camera/depth (needs `[camera]` in the configuration).
+    Camera,
     /// camera/depth → perception/estimate.
     Perception,
     /// The fixed-rate control core: estimates and robot state → control/command.
@@ -31,9 +36,13 @@ pub struct Args {
     /// The cell's configuration.
     #[arg(long, default_value = "config/plyfollow.toml")]
     config: PathBuf,
-    /// The nodes to start (comma-separated; default all).
-    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [Node::Perception, Node::Control, Node::Ur])]
+    /// The nodes to start (comma-separated; default: perception, control and ur, and camera when
+    /// the configuration has a `[camera]` table).
+    #[arg(long, value_enum, value_delimiter = ',')]
     nodes: Vec<Node>,
+    /// Record every key of the cell into DIR/<cell>-<UTC time>.mcap while the nodes run.
+    #[arg(long, value_name = "DIR")]
+    record: Option<PathBuf>,
     /// Stop after this many seconds (default: until Ctrl-C or SIGTERM).
     #[arg(long, value_name = "SECONDS")]
     duration: Option<f64>,
@@ -41,7 +50,7 @@ pub struct Args {
     zenoh: ZenohArgs,
 }
 
-async fn shutdown_signal() -> &'static str {
+pub async fn shutdown_signal() -> &'static str {
     #[cfg(unix)]
     {
         let mut term = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
@@ -70,7 +79,29 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         Some(s) => anyhow::bail!("--duration {s}: must be a positive number of seconds"),
         None => None,
     };
-    let want = |n: Node| args.nodes.contains(&n);
+    let nodes = if args.nodes.is_empty() {
+        let mut n = vec![Node::Perception, Node::Control, Node::Ur];
+        if loaded.config.camera.is_some() {
+            n.insert(0, Node::Camera);
+        }
+        n
+    } else {
+        args.nodes.clone()
+    };
+    let want = |n: Node| nodes.contains(&n);
+    if want(Node::Camera) && loaded.config.camera.is_none() {
+        anyhow::bail!(
+            "--nodes camera: {} has no [camera] table (the ROS 2 depth topic to read)",
+            args.config.display()
+        );
+    }
+    let record_path = match &args.record {
+        Some(dir) => {
+            std::fs::create_dir_all(dir).with_context(|| format!("--record {}: creating the folder", dir.display()))?;
+            Some(crate::record::file_in(dir, &loaded.config.cell))
+        }
+        None => None,
+    };
     // The model loads before anything starts, so a bad one stops nothing.
     let estimator = if want(Node::Perception) {
         Some(
@@ -79,6 +110,15 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         )
     } else {
         None
+    };
+    // The camera source checks CameraInfo against the model card's camera.
+    let card = match &estimator {
+        Some(e) => e.card().cloned(),
+        None if want(Node::Camera) => Some(
+            plyfollow_io::estimator::ModelCard::read(&loaded.model_dir)
+                .with_context(|| format!("perception.model in {}: {}", args.config.display(), loaded.model_dir.display()))?,
+        ),
+        None => None,
     };
     let rt = crate::runtime(2)?;
     rt.block_on(async move {
@@ -89,6 +129,28 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             let a = args.zenoh.for_participant(k);
             k += 1;
             a
+        };
+        // The recorder first, so it sees the nodes' first messages.
+        let recorder = match &record_path {
+            Some(path) => {
+                let s = next_args().open().await?;
+                let options = RecordOptions::from_section(&loaded.config.record, &loaded.config.cell);
+                let r = Recorder::record_cell(&s, &keys, path, &options).await?;
+                sessions.push(s);
+                Some((r, std::time::Instant::now()))
+            }
+            None => None,
+        };
+        let camera = if want(Node::Camera) {
+            let options = loaded
+                .camera_options(card.as_ref())
+                .context("[camera]: the topic has no Zenoh key (checked when the file was loaded)")?;
+            let s = next_args().open().await?;
+            let node = CameraNode::start(&s, &keys, options).await?;
+            sessions.push(s);
+            Some(node)
+        } else {
+            None
         };
         let perception = match estimator {
             Some(est) => {
@@ -144,6 +206,14 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         }
         if let Some(p) = perception {
             p.stop();
+        }
+        if let Some(c) = camera {
+            c.stop();
+        }
+        // Last, so the stop's messages are in the recording.
+        if let Some((r, started)) = recorder {
+            let report = r.stop()?;
+            info!("{}", crate::record::summary(&report, started.elapsed().as_secs_f64()));
         }
         for s in sessions {
             let _ = s.close().await;

@@ -1,0 +1,114 @@
+//! What the project's plots share: the embedded font, writing an RGB buffer as a PNG, and
+//! stacked time-series panels.
+
+use std::path::Path;
+
+use plotters::style::FontStyle;
+
+/// The font the plots are drawn with: DejaVu Sans (`io/tools/assets/`, its licence beside it),
+/// embedded so that no system font is needed.
+pub static FONT: &[u8] = include_bytes!("../tools/assets/DejaVuSans.ttf");
+
+/// Registers [`FONT`] as plotters' `sans-serif` (harmless to repeat: the entry is replaced).
+pub fn register_font() -> Result<(), String> {
+    plotters::style::register_font("sans-serif", FontStyle::Normal, FONT).map_err(|_| "the embedded font is not usable".to_owned())
+}
+
+/// Writes a `w × h` RGB buffer (8 bits per channel) as a PNG.
+pub fn write_rgb_png(path: &Path, w: u32, h: u32, rgb: &[u8]) -> std::io::Result<()> {
+    let file = std::fs::File::create(path)?;
+    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), w, h);
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(png::BitDepth::Eight);
+    enc.set_compression(png::Compression::Fast);
+    let mut writer = enc.write_header().map_err(std::io::Error::other)?;
+    writer.write_image_data(rgb).map_err(std::io::Error::other)?;
+    writer.finish().map_err(std::io::Error::other)
+}
+
+/// One line of a panel: its legend, its points `(t, y)`, dashed or not.
+pub struct Line {
+    /// Legend text.
+    pub name: String,
+    /// Points, time in seconds.
+    pub points: Vec<(f64, f64)>,
+    /// Drawn dashed (a reference, a recording) rather than solid.
+    pub dashed: bool,
+}
+
+/// One panel: a caption, the y axis' label, its lines.
+pub struct Panel {
+    /// Caption above the panel.
+    pub caption: String,
+    /// The y axis' label (with the unit).
+    pub ylabel: String,
+    /// The lines.
+    pub lines: Vec<Line>,
+}
+
+/// Draws `panels` stacked, sharing the time axis, into the PNG `path` (`w × h` pixels).
+pub fn time_series(path: &Path, title: &str, panels: &[Panel], w: u32, h: u32) -> Result<(), String> {
+    use plotters::prelude::*;
+    register_font()?;
+    let e = |e: &dyn std::fmt::Display| format!("drawing {}: {e}", path.display());
+    let mut buf = vec![0u8; (w * h * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        root.fill(&WHITE).map_err(|x| e(&x))?;
+        let root = root.titled(title, ("sans-serif", 22)).map_err(|x| e(&x))?;
+        let areas = root.split_evenly((panels.len().max(1), 1));
+        let t_end = panels
+            .iter()
+            .flat_map(|p| p.lines.iter().flat_map(|l| l.points.last().map(|p| p.0)))
+            .fold(1e-3, f64::max);
+        let colours = [RED, BLUE, RGBColor(0, 150, 0), MAGENTA, RGBColor(230, 140, 0), BLACK];
+        for (panel, area) in panels.iter().zip(&areas) {
+            let ys = panel
+                .lines
+                .iter()
+                .flat_map(|l| l.points.iter().map(|p| p.1))
+                .filter(|y| y.is_finite());
+            let (lo, hi) = ys.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), y| (lo.min(y), hi.max(y)));
+            let (lo, hi) = if lo.is_finite() { (lo, hi) } else { (-1.0, 1.0) };
+            let pad = ((hi - lo) * 0.08).max(1e-3);
+            let mut chart = ChartBuilder::on(area)
+                .caption(&panel.caption, ("sans-serif", 17))
+                .margin(8)
+                .x_label_area_size(30)
+                .y_label_area_size(64)
+                .build_cartesian_2d(0.0..t_end, (lo - pad)..(hi + pad))
+                .map_err(|x| e(&x))?;
+            chart
+                .configure_mesh()
+                .x_desc("time, s")
+                .y_desc(panel.ylabel.as_str())
+                .label_style(("sans-serif", 13))
+                .draw()
+                .map_err(|x| e(&x))?;
+            for (i, line) in panel.lines.iter().enumerate() {
+                let c: RGBAColor = colours[i % colours.len()].to_rgba();
+                let style = ShapeStyle::from(c).stroke_width(if line.dashed { 1 } else { 2 });
+                let pts = line.points.iter().copied().filter(|p| p.1.is_finite());
+                let drawn = if line.dashed {
+                    chart.draw_series(DashedLineSeries::new(pts, 4, 3, style))
+                } else {
+                    chart.draw_series(LineSeries::new(pts, style))
+                }
+                .map_err(|x| e(&x))?;
+                drawn
+                    .label(line.name.as_str())
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)));
+            }
+            chart
+                .configure_series_labels()
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .label_font(("sans-serif", 13))
+                .position(SeriesLabelPosition::UpperRight)
+                .draw()
+                .map_err(|x| e(&x))?;
+        }
+        root.present().map_err(|x| e(&x))?;
+    }
+    write_rgb_png(path, w, h, &buf).map_err(|x| e(&x))
+}

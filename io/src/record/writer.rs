@@ -1,0 +1,464 @@
+//! Writing a recording: [`McapSink`] turns (key tail, payload, times) into MCAP records; the
+//! [`Recorder`] shell subscribes to a cell and feeds a sink from a writer thread through a bounded
+//! queue, dropping (and counting) instead of ever blocking a Zenoh callback.
+//!
+//! Crash safety comes from the MCAP layout: messages go into compressed chunks, and a chunk is
+//! written whole when it is full or at the latest `flush_every` after its first message. A
+//! recording cut off by a crash or a power loss therefore ends with complete chunks plus at most
+//! one partial record, which the reader ([`super::reader`]) drops, reporting where.
+
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::io::{BufWriter, Seek, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use thiserror::Error;
+use tracing::{info, warn};
+
+use super::format::{self, ChannelKind};
+use crate::util::lock;
+
+/// Options of a recording.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordOptions {
+    /// Uncompressed bytes per chunk.
+    pub chunk_bytes: u64,
+    /// zstd level, 0: uncompressed chunks.
+    pub zstd_level: i32,
+    /// Messages waiting for the writer; beyond this they are dropped and counted.
+    pub queue: usize,
+    /// A chunk is written at the latest this long after its first message.
+    pub flush_every: Duration,
+    /// The cell recorded (for the metadata record).
+    pub cell: String,
+}
+
+impl Default for RecordOptions {
+    fn default() -> Self {
+        RecordOptions {
+            chunk_bytes: 4 << 20,
+            zstd_level: 3,
+            queue: 256,
+            flush_every: Duration::from_secs(1),
+            cell: crate::keys::DEFAULT_CELL.to_owned(),
+        }
+    }
+}
+
+impl RecordOptions {
+    /// The options of `[record]` for the cell `cell`.
+    pub fn from_section(s: &crate::config::RecordSection, cell: &str) -> RecordOptions {
+        RecordOptions {
+            chunk_bytes: s.chunk_kib * 1024,
+            zstd_level: s.zstd_level,
+            queue: s.queue,
+            cell: cell.to_owned(),
+            ..RecordOptions::default()
+        }
+    }
+}
+
+/// A recording that could not be written.
+#[derive(Debug, Error)]
+pub enum RecordError {
+    /// The file could not be created.
+    #[error("creating {path}")]
+    Create {
+        /// The file.
+        path: PathBuf,
+        /// The operating system's error.
+        source: std::io::Error,
+    },
+    /// The MCAP writer failed (a full disk, a closed file).
+    #[error("writing {path}")]
+    Write {
+        /// The file.
+        path: PathBuf,
+        /// The writer's error.
+        source: mcap::McapError,
+    },
+    /// The writer thread could not be started.
+    #[error("starting the recorder thread")]
+    Thread(#[source] std::io::Error),
+    /// A Zenoh declaration failed.
+    #[error("zenoh: subscribing to {key}")]
+    Subscribe {
+        /// The key expression.
+        key: String,
+        /// Zenoh's error.
+        source: zenoh::Error,
+    },
+}
+
+/// Per-topic counts of a recording.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct RecordReport {
+    /// The file.
+    pub path: PathBuf,
+    /// Messages written, by MCAP topic.
+    pub messages: BTreeMap<String, u64>,
+    /// Messages dropped because the writer was behind.
+    pub dropped: u64,
+    /// Depth frames that were not valid frames (written nowhere, counted).
+    pub bad_frames: u64,
+    /// Payloads on JSON keys that were not JSON (written as they were, counted).
+    pub not_json: u64,
+    /// Bytes of the file.
+    pub bytes: u64,
+}
+
+impl RecordReport {
+    /// All messages written.
+    pub fn total(&self) -> u64 {
+        self.messages.values().sum()
+    }
+}
+
+struct Chan {
+    id: u16,
+    sequence: u32,
+}
+
+/// An MCAP file being written: channels are added as their first message arrives.
+pub struct McapSink<W: Write + Seek> {
+    writer: mcap::Writer<W>,
+    path: PathBuf,
+    channels: HashMap<String, Chan>,
+    raw_image_schema: Option<u16>,
+    flush_every: Duration,
+    chunk_started: Option<Instant>,
+    report: RecordReport,
+}
+
+impl McapSink<BufWriter<File>> {
+    /// Creates `path` (truncating it) and writes the header and the metadata record.
+    pub fn create(path: &Path, options: &RecordOptions) -> Result<Self, RecordError> {
+        let file = File::create(path).map_err(|source| RecordError::Create {
+            path: path.to_owned(),
+            source,
+        })?;
+        McapSink::new(BufWriter::with_capacity(1 << 20, file), path, options)
+    }
+}
+
+impl<W: Write + Seek> McapSink<W> {
+    /// A sink writing to `w` (`path` names it in errors).
+    pub fn new(w: W, path: &Path, options: &RecordOptions) -> Result<Self, RecordError> {
+        let werr = |source| RecordError::Write {
+            path: path.to_owned(),
+            source,
+        };
+        let compression = (options.zstd_level > 0).then_some(mcap::Compression::Zstd);
+        let mut writer = mcap::WriteOptions::new()
+            .profile(format::PROFILE)
+            .library(concat!("plyfollow ", env!("CARGO_PKG_VERSION")))
+            .compression(compression)
+            .compression_level(options.zstd_level.max(0) as u32)
+            .chunk_size(Some(options.chunk_bytes))
+            .create(w)
+            .map_err(werr)?;
+        let metadata = mcap::records::Metadata {
+            name: format::METADATA_NAME.to_owned(),
+            metadata: BTreeMap::from([
+                ("cell".to_owned(), options.cell.clone()),
+                ("plyfollow_version".to_owned(), env!("CARGO_PKG_VERSION").to_owned()),
+                ("started_unix_us".to_owned(), crate::clock::wall_us().to_string()),
+            ]),
+        };
+        writer.write_metadata(&metadata).map_err(werr)?;
+        Ok(McapSink {
+            writer,
+            path: path.to_owned(),
+            channels: HashMap::new(),
+            raw_image_schema: None,
+            flush_every: options.flush_every,
+            chunk_started: None,
+            report: RecordReport {
+                path: path.to_owned(),
+                ..RecordReport::default()
+            },
+        })
+    }
+
+    fn werr(&self) -> impl Fn(mcap::McapError) -> RecordError + '_ {
+        |source| RecordError::Write {
+            path: self.path.clone(),
+            source,
+        }
+    }
+
+    fn channel(&mut self, tail: &str, kind: ChannelKind, first: &[u8]) -> Result<&mut Chan, RecordError> {
+        if !self.channels.contains_key(tail) {
+            let topic = format::topic_of(tail);
+            let id = match kind {
+                ChannelKind::DepthImage => {
+                    let schema = match self.raw_image_schema {
+                        Some(s) => s,
+                        None => {
+                            let (name, encoding, data, _) = format::raw_image_schema();
+                            let s = self.writer.add_schema(&name, &encoding, &data).map_err(self.werr())?;
+                            self.raw_image_schema = Some(s);
+                            s
+                        }
+                    };
+                    let enc = format::raw_image_schema().3;
+                    self.writer
+                        .add_channel(schema, &topic, &enc, &BTreeMap::new())
+                        .map_err(self.werr())?
+                }
+                ChannelKind::Json => {
+                    let first: serde_json::Value = serde_json::from_slice(first).unwrap_or(serde_json::Value::Null);
+                    let title = format::message_type(tail);
+                    let schema = serde_json::to_vec(&format::json_schema_of(title, &first)).unwrap_or_default();
+                    let s = self.writer.add_schema(title, "jsonschema", &schema).map_err(self.werr())?;
+                    self.writer.add_channel(s, &topic, "json", &BTreeMap::new()).map_err(self.werr())?
+                }
+            };
+            self.channels.insert(tail.to_owned(), Chan { id, sequence: 0 });
+        }
+        Ok(self.channels.get_mut(tail).expect("inserted above"))
+    }
+
+    /// Writes one message published on the key tail `tail`: `log_ns` when it was received,
+    /// `publish_ns` when it was published (UNIX ns).
+    pub fn write(&mut self, tail: &str, payload: &[u8], log_ns: u64, publish_ns: u64) -> Result<(), RecordError> {
+        let kind = format::channel_kind(tail);
+        let converted;
+        let (data, frame_seq) = match kind {
+            ChannelKind::DepthImage => match format::depth_to_raw_image(payload) {
+                Ok((bytes, seq)) => {
+                    converted = bytes;
+                    (converted.as_slice(), Some(seq))
+                }
+                Err(_) => {
+                    self.report.bad_frames += 1;
+                    return Ok(());
+                }
+            },
+            ChannelKind::Json => {
+                if serde_json::from_slice::<serde::de::IgnoredAny>(payload).is_err() {
+                    self.report.not_json += 1;
+                }
+                (payload, None)
+            }
+        };
+        let chan = self.channel(tail, kind, payload)?;
+        let sequence = frame_seq.unwrap_or(chan.sequence);
+        chan.sequence = chan.sequence.wrapping_add(1);
+        let header = mcap::records::MessageHeader {
+            channel_id: chan.id,
+            sequence,
+            log_time: log_ns,
+            publish_time: publish_ns,
+        };
+        self.writer.write_to_known_channel(&header, data).map_err(self.werr())?;
+        *self.report.messages.entry(format::topic_of(tail)).or_default() += 1;
+        let started = *self.chunk_started.get_or_insert_with(Instant::now);
+        if started.elapsed() >= self.flush_every {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    /// Ends the current chunk and writes it (and everything before it) to the file.
+    pub fn flush(&mut self) -> Result<(), RecordError> {
+        self.chunk_started = None;
+        self.writer.flush().map_err(self.werr())
+    }
+
+    /// Writes the summary and the footer: the file is complete.
+    pub fn finish(mut self) -> Result<RecordReport, RecordError> {
+        self.writer.finish().map_err(self.werr())?;
+        drop(self.writer);
+        self.report.bytes = std::fs::metadata(&self.path).map(|m| m.len()).unwrap_or(0);
+        Ok(self.report)
+    }
+
+    /// The counts so far.
+    pub fn report(&self) -> &RecordReport {
+        &self.report
+    }
+}
+
+/// One message on its way to the writer, or the end.
+enum Item {
+    Message {
+        tail: String,
+        payload: Vec<u8>,
+        log_ns: u64,
+        publish_ns: u64,
+    },
+    /// Write what came before, complete the file, stop.
+    End,
+}
+
+/// The queue side of a recorder: cheap to clone, never blocks.
+#[derive(Clone)]
+pub struct RecordQueue {
+    tx: SyncSender<Item>,
+    dropped: Arc<AtomicU64>,
+}
+
+impl RecordQueue {
+    /// Queues one message; a full queue drops it and counts it.
+    pub fn push(&self, tail: &str, payload: Vec<u8>, log_ns: u64, publish_ns: u64) {
+        let item = Item::Message {
+            tail: tail.to_owned(),
+            payload,
+            log_ns,
+            publish_ns,
+        };
+        match self.tx.try_send(item) {
+            Ok(()) => {}
+            Err(TrySendError::Full(_)) | Err(TrySendError::Disconnected(_)) => {
+                self.dropped.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+    }
+}
+
+/// A recording in progress: a writer thread draining a bounded queue into an [`McapSink`].
+pub struct Recorder {
+    queue: Option<RecordQueue>,
+    thread: Option<JoinHandle<Result<RecordReport, RecordError>>>,
+    written: Arc<Mutex<RecordReport>>,
+    _sub: Option<zenoh::pubsub::Subscriber<()>>,
+}
+
+impl Recorder {
+    /// Starts writing `path`; messages come through [`Recorder::queue`].
+    pub fn start(path: &Path, options: &RecordOptions) -> Result<Recorder, RecordError> {
+        let sink = McapSink::create(path, options)?;
+        let (tx, rx) = sync_channel::<Item>(options.queue);
+        let dropped = Arc::new(AtomicU64::new(0));
+        let written = Arc::new(Mutex::new(sink.report().clone()));
+        let w = written.clone();
+        let d = dropped.clone();
+        let flush_every = options.flush_every;
+        let thread = std::thread::Builder::new()
+            .name("recorder".into())
+            .spawn(move || {
+                // Recording is background work next to a real-time control loop.
+                let _ = crate::sched::background_current_thread();
+                drain(sink, rx, &w, &d, flush_every)
+            })
+            .map_err(RecordError::Thread)?;
+        Ok(Recorder {
+            queue: Some(RecordQueue { tx, dropped }),
+            thread: Some(thread),
+            written,
+            _sub: None,
+        })
+    }
+
+    /// Starts recording every key of the cell `keys` (`plyfollow/<cell>/**`) into `path`.
+    pub async fn record_cell(
+        session: &zenoh::Session,
+        keys: &crate::keys::Keys,
+        path: &Path,
+        options: &RecordOptions,
+    ) -> Result<Recorder, RecordError> {
+        let mut rec = Recorder::start(path, options)?;
+        let queue = rec.queue().expect("a started recorder has a queue");
+        let prefix = format!("{}/", keys.prefix());
+        let key = format!("{}/**", keys.prefix());
+        let sub = session
+            .declare_subscriber(key.as_str())
+            .callback(move |sample| {
+                let log_ns = crate::clock::wall_us() * 1000;
+                let Some(tail) = sample.key_expr().as_str().strip_prefix(prefix.as_str()) else {
+                    return;
+                };
+                let publish_ns = sample.timestamp().map_or(log_ns, |t| {
+                    t.get_time()
+                        .to_system_time()
+                        .duration_since(std::time::UNIX_EPOCH)
+                        .map_or(log_ns, |d| d.as_nanos() as u64)
+                });
+                queue.push(tail, sample.payload().to_bytes().into_owned(), log_ns, publish_ns);
+            })
+            .await
+            .map_err(|source| RecordError::Subscribe { key: key.clone(), source })?;
+        info!(path = %path.display(), "recording {key}");
+        rec._sub = Some(sub);
+        Ok(rec)
+    }
+
+    /// The queue to push messages into (`None` once stopping).
+    pub fn queue(&self) -> Option<RecordQueue> {
+        self.queue.clone()
+    }
+
+    /// The counts written so far (updated at each chunk).
+    pub fn progress(&self) -> RecordReport {
+        lock(&self.written).clone()
+    }
+
+    /// Stops receiving, writes what is queued, and completes the file.
+    pub fn stop(mut self) -> Result<RecordReport, RecordError> {
+        self._sub = None;
+        if let Some(q) = self.queue.take() {
+            // Blocking here is fine: this is the end, not a callback.
+            let _ = q.tx.send(Item::End);
+        }
+        match self.thread.take().map(JoinHandle::join) {
+            Some(Ok(r)) => r,
+            Some(Err(_)) => Err(RecordError::Thread(std::io::Error::other("the recorder thread panicked"))),
+            None => Ok(self.progress()),
+        }
+    }
+}
+
+fn drain(
+    mut sink: McapSink<BufWriter<File>>,
+    rx: Receiver<Item>,
+    written: &Mutex<RecordReport>,
+    dropped: &AtomicU64,
+    flush_every: Duration,
+) -> Result<RecordReport, RecordError> {
+    let mut failed: Option<RecordError> = None;
+    loop {
+        match rx.recv_timeout(flush_every) {
+            Ok(Item::End) | Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
+            Ok(Item::Message {
+                tail,
+                payload,
+                log_ns,
+                publish_ns,
+            }) => {
+                if failed.is_none()
+                    && let Err(e) = sink.write(&tail, &payload, log_ns, publish_ns)
+                {
+                    warn!("recorder: {}; further messages are dropped", crate::error_report(&e));
+                    failed = Some(e);
+                }
+                if failed.is_some() {
+                    dropped.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
+                // Quiet keys still reach the disk within `flush_every`.
+                if failed.is_none()
+                    && let Err(e) = sink.flush()
+                {
+                    warn!("recorder: {}", crate::error_report(&e));
+                    failed = Some(e);
+                }
+            }
+        }
+        let mut w = lock(written);
+        *w = sink.report().clone();
+        w.dropped = dropped.load(Ordering::Relaxed);
+    }
+    if let Some(e) = failed {
+        return Err(e);
+    }
+    let mut report = sink.finish()?;
+    report.dropped = dropped.load(Ordering::Relaxed);
+    Ok(report)
+}

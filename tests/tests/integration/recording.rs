@@ -1,0 +1,347 @@
+//! Recordings as a user makes them: the real `plyfollow record` binary on real Zenoh, read back
+//! by Foxglove's Python MCAP reader (an implementation we did not write), killed mid-run and
+//! still readable, replayed into a cell (never its commands), and replayed offline through
+//! perception and the core, deterministically.
+#![allow(clippy::unwrap_used)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Duration;
+
+use plyfollow_io::record::{McapFile, McapSink, ReadEnd, RecordOptions};
+use plyfollow_io::{DepthFrame, DepthPixels, Keys, ZenohArgs};
+use plyfollow_tests::free_port;
+
+pub fn plyfollow_bin() -> PathBuf {
+    let exe = std::env::current_exe().unwrap();
+    let dir = exe.parent().and_then(|d| d.parent()).unwrap();
+    let bin = dir.join(format!("plyfollow{}", std::env::consts::EXE_SUFFIX));
+    assert!(bin.is_file(), "{} is missing: build the workspace first", bin.display());
+    bin
+}
+
+pub fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// The venv with eclipse-zenoh, rosbags and mcap (made by `tests/python/setup.sh` if missing).
+pub fn python() -> PathBuf {
+    let out = Command::new("bash")
+        .arg(root().join("tests/python/setup.sh"))
+        .stderr(Stdio::inherit())
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "tests/python/setup.sh failed");
+    PathBuf::from(String::from_utf8(out.stdout).unwrap().trim().lines().last().unwrap())
+}
+
+pub fn temp_dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("plyfollow-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// Foxglove's Python reader's view of `path`: per topic (schema, message encoding, count, first
+/// JSON message, its JSON schema), and the error that ended the read.
+pub fn python_count(path: &Path) -> serde_json::Value {
+    let out = Command::new(python())
+        .arg(root().join("tests/python/ros_bag.py"))
+        .arg("count")
+        .arg(path)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "ros_bag.py count: {}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+fn frame(seq: u64) -> Vec<u8> {
+    DepthFrame {
+        seq,
+        stamp_us: 1_765_000_000_000_000 + seq * 33_333,
+        width: 64,
+        height: 48,
+        pixels: DepthPixels::Millimetres((0..64 * 48).map(|i| (i as u16 * 3 + seq as u16) % 2000 + 300).collect()),
+    }
+    .encode()
+    .unwrap()
+}
+
+fn json(seq: u64) -> Vec<u8> {
+    serde_json::to_vec(&serde_json::json!({"seq": seq, "stamp_us": 1_765_000_000_000_000u64 + seq, "value": {"x": 0.001 * seq as f64}}))
+        .unwrap()
+}
+
+/// Publishes `n` messages on each of four keys (a depth frame and three JSON keys) at about
+/// `hz`, counting them in `sent` as they go out.
+async fn publish(session: &zenoh::Session, keys: &Keys, n: u64, hz: f64, sent: Arc<AtomicU64>) {
+    let tails = ["robot/state", "perception/estimate", "control/status"];
+    for i in 0..n {
+        session.put(keys.camera_depth(), frame(i)).await.unwrap();
+        for t in tails {
+            session.put(format!("{}/{t}", keys.prefix()), json(i)).await.unwrap();
+        }
+        sent.fetch_add(1, Ordering::SeqCst);
+        tokio::time::sleep(Duration::from_secs_f64(1.0 / hz)).await;
+    }
+}
+
+fn start_recorder(out: &Path, endpoint: &str, cell: &str) -> std::process::Child {
+    Command::new(plyfollow_bin())
+        .args(["record", "--cell", cell, "--out"])
+        .arg(out)
+        .args(["-m", "peer", "-e", endpoint, "--no-multicast-scouting"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn record_writes_every_key_and_foxgloves_reader_counts_the_same() {
+    let dir = temp_dir("record");
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port().unwrap());
+    let session = ZenohArgs::listen_on(&endpoint).open().await.unwrap();
+    let keys = Keys::for_cell("rec-a").unwrap();
+    let out = dir.join("run.mcap");
+    let mut child = start_recorder(&out, &endpoint, "rec-a");
+    // The recorder's subscription must reach this session before the first put counts.
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    publish(&session, &keys, 60, 60.0, Arc::new(AtomicU64::new(0))).await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let pid = child.id().to_string();
+    assert!(Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
+    let status = child.wait().unwrap();
+    let mut stdout = String::new();
+    std::io::Read::read_to_string(child.stdout.as_mut().unwrap(), &mut stdout).unwrap();
+    assert!(status.success(), "plyfollow record failed: {stdout}");
+    assert!(stdout.contains("240 messages"), "{stdout}");
+
+    // Ours: complete, every message.
+    let file = McapFile::open(&out).unwrap();
+    let (channels, end) = file.channels().unwrap();
+    assert_eq!(end, ReadEnd::Complete);
+    assert_eq!(channels.len(), 4, "{channels:?}");
+    for c in &channels {
+        assert_eq!(c.messages, 60, "{c:?}");
+    }
+    // Foxglove's: the same channels, counts, schemas and encodings; the JSON as published.
+    let py = python_count(&out);
+    assert!(py["error"].is_null(), "{py}");
+    let t = &py["topics"];
+    assert_eq!(t.as_object().unwrap().len(), 4, "{py}");
+    assert_eq!(t["/camera/depth"]["schema"], "foxglove.RawImage");
+    assert_eq!(t["/camera/depth"]["schema_encoding"], "protobuf");
+    assert_eq!(t["/camera/depth"]["message_encoding"], "protobuf");
+    for tail in ["robot/state", "perception/estimate", "control/status", "camera/depth"] {
+        assert_eq!(t[format!("/{tail}")]["messages"], 60, "{tail}: {py}");
+    }
+    for tail in ["robot/state", "perception/estimate", "control/status"] {
+        let c = &t[format!("/{tail}")];
+        assert_eq!(c["message_encoding"], "json");
+        assert_eq!(c["schema_encoding"], "jsonschema");
+        assert_eq!(c["first"], serde_json::from_slice::<serde_json::Value>(&json(0)).unwrap());
+        assert_eq!(c["schema_data"]["properties"]["value"]["properties"]["x"]["type"], "number", "{c}");
+    }
+    // The frames come back as published (pixels, stamp, sequence number).
+    let mut seen = 0u64;
+    plyfollow_io::record::frames::for_each_frame(&file, None, |f| {
+        assert_eq!(f.frame.unwrap().encode().unwrap(), frame(seen));
+        seen += 1;
+        true
+    })
+    .unwrap();
+    assert_eq!(seen, 60);
+    let _ = session.close().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_recorder_killed_mid_run_leaves_its_complete_chunks_readable() {
+    let dir = temp_dir("record-kill");
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port().unwrap());
+    let session = ZenohArgs::listen_on(&endpoint).open().await.unwrap();
+    let keys = Keys::for_cell("rec-b").unwrap();
+    let out = dir.join("cut.mcap");
+    let mut child = start_recorder(&out, &endpoint, "rec-b");
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let sent = Arc::new(AtomicU64::new(0));
+    let publisher = {
+        let (s, k, sent) = (session.clone(), keys.clone(), sent.clone());
+        tokio::spawn(async move { publish(&s, &k, 100_000, 50.0, sent).await })
+    };
+    tokio::time::sleep(Duration::from_secs(4)).await;
+    // What was sent more than the flush interval (1 s) and a margin before the kill is on disk.
+    let sent_before = sent.load(Ordering::SeqCst);
+    tokio::time::sleep(Duration::from_millis(1800)).await;
+    child.kill().unwrap(); // SIGKILL: no summary, no footer, a chunk half written
+    child.wait().unwrap();
+    publisher.abort();
+
+    let file = McapFile::open(&out).unwrap();
+    let (channels, end) = file.channels().unwrap();
+    assert!(matches!(end, ReadEnd::CutOff { .. }), "{end:?}");
+    let ours: u64 = channels.iter().map(|c| c.messages).sum();
+    let frames = channels.iter().find(|c| c.topic == "/camera/depth").map_or(0, |c| c.messages);
+    assert!(
+        frames >= sent_before,
+        "{frames} frames readable, {sent_before} were sent over 1.8 s before the kill"
+    );
+    // Foxglove's reader recovers exactly the same messages, then stops at the damage.
+    let py = python_count(&out);
+    let theirs: u64 = py["topics"]
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|t| t["messages"].as_u64().unwrap())
+        .sum();
+    assert_eq!(theirs, ours, "{py}");
+    let _ = session.close().await;
+}
+
+/// A recording written in-process, with everything a cell publishes, commands included.
+fn synthetic_recording(path: &Path) {
+    let mut sink = McapSink::create(path, &RecordOptions::default()).unwrap();
+    let t0 = 1_765_000_000_000_000_000u64;
+    for i in 0..20u64 {
+        let t = t0 + i * 33_000_000;
+        sink.write("camera/depth", &frame(i), t, t).unwrap();
+        for tail in ["robot/state", "control/command", "control/operator", "control/status", "sim/fault"] {
+            sink.write(tail, &json(i), t + 1000, t + 1000).unwrap();
+        }
+    }
+    sink.finish().unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn replay_republishes_a_recording_but_never_what_acts_on_a_cell() {
+    let dir = temp_dir("replay-live");
+    let path = dir.join("syn.mcap");
+    synthetic_recording(&path);
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port().unwrap());
+    let session = ZenohArgs::listen_on(&endpoint).open().await.unwrap();
+    let keys = Keys::for_cell("replayed").unwrap();
+    let counts = Arc::new(std::sync::Mutex::new(std::collections::BTreeMap::<String, u64>::new()));
+    let c = counts.clone();
+    let prefix = format!("{}/", keys.prefix());
+    let _sub = session
+        .declare_subscriber(format!("{}/**", keys.prefix()))
+        .callback(move |s| {
+            let tail = s.key_expr().as_str().trim_start_matches(prefix.as_str()).to_owned();
+            if tail == "camera/depth" {
+                assert!(DepthFrame::decode(&s.payload().to_bytes()).is_ok());
+            }
+            *c.lock().unwrap().entry(tail).or_default() += 1;
+        })
+        .await
+        .unwrap();
+    let out = tokio::task::spawn_blocking(move || {
+        Command::new(plyfollow_bin())
+            .args(["replay", "--speed", "4", "--cell", "replayed"])
+            .arg(&path)
+            .args(["-m", "peer", "-e", &endpoint, "--no-multicast-scouting"])
+            .output()
+            .unwrap()
+    })
+    .await
+    .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let counts = counts.lock().unwrap().clone();
+    let want: std::collections::BTreeMap<String, u64> = [("camera/depth", 20), ("control/status", 20), ("robot/state", 20)]
+        .into_iter()
+        .map(|(k, v)| (k.to_owned(), v))
+        .collect();
+    assert_eq!(counts, want, "stdout: {}", String::from_utf8_lossy(&out.stdout));
+    let _ = session.close().await;
+}
+
+/// A closed loop in virtual time with the shipped CNN, recorded; replayed offline with the same
+/// model and configuration, twice.
+#[test]
+fn offline_replay_is_deterministic_and_commands_what_the_recorded_loop_commanded() {
+    use plyfollow_io::replay::{OfflineOptions, command_differences, replay_offline};
+    let dir = temp_dir("replay-offline");
+    let path = dir.join("virtual.mcap");
+    let config = root().join("config/sim.toml");
+    let mut cell = plyfollow_sim::virtual_cell::VirtualCell::new(plyfollow_sim::virtual_cell::VirtualOptions {
+        scenario: Some("follow_demo".into()),
+        estimator: plyfollow_sim::cell::EstimatorChoice::Model(None),
+        ..plyfollow_sim::virtual_cell::VirtualOptions::new(&config, 3)
+    })
+    .unwrap();
+    cell.record_to(&path).unwrap();
+    assert!(cell.enable(5.0).unwrap());
+    cell.run_for(10.0).unwrap();
+    let report = cell.finish_recording().unwrap().unwrap();
+    assert!(report.messages["/camera/depth"] > 250, "{report:?}");
+
+    let loaded = plyfollow_io::config::Config::load(&config).unwrap();
+    let run = || {
+        let est = plyfollow_io::estimator::Estimator::load_dir(&loaded.model_dir).unwrap();
+        replay_offline(&McapFile::open(&path).unwrap(), est, &loaded, &OfflineOptions::default()).unwrap()
+    };
+    let a = run();
+    let b = run();
+    if let Some(i) = (0..a.ticks.len().max(b.ticks.len())).find(|&i| a.ticks.get(i) != b.ticks.get(i)) {
+        panic!(
+            "two offline replays differ at tick {i}: {:?} vs {:?}",
+            a.ticks.get(i),
+            b.ticks.get(i)
+        );
+    }
+    if let Some(i) = (0..a.frames.len().max(b.frames.len())).find(|&i| a.frames.get(i) != b.frames.get(i)) {
+        panic!(
+            "two offline replays differ at frame {i}: {:?} vs {:?}",
+            a.frames.get(i),
+            b.frames.get(i)
+        );
+    }
+    assert_eq!(a, b);
+    assert_eq!(a.end, ReadEnd::Complete);
+    // Every recorded frame estimated, as the recorded loop did, to the same values: the same
+    // model on the same frames.
+    let both: Vec<_> = a
+        .frames
+        .iter()
+        .filter_map(|f| Some((f.replayed.as_ref()?, f.recorded.as_ref()?)))
+        .collect();
+    assert!(
+        both.len() as f64 > 0.9 * a.frames.len() as f64,
+        "{} of {} frames",
+        both.len(),
+        a.frames.len()
+    );
+    for (r, rec) in &both {
+        // The recording holds the estimate as JSON: its floats read back within an ulp or so.
+        let d = r
+            .value
+            .to_array()
+            .iter()
+            .zip(rec.value.to_array())
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(d < 1e-12, "frame {}: replayed {:?}, recorded {:?}", r.frame_seq, r.value, rec.value);
+    }
+    // The core, fed what the recorded one was fed, commands what it commanded: the remaining
+    // differences come from when each estimate reaches the core (modelled latency).
+    let following = a.ticks.iter().filter(|t| t.mode == plyfollow_core::Mode::Following).count();
+    let modes: std::collections::BTreeMap<String, usize> = a.ticks.iter().fold(Default::default(), |mut m, t| {
+        *m.entry(format!("{:?}", t.mode)).or_default() += 1;
+        m
+    });
+    assert!(
+        following as f64 > 0.8 * a.ticks.len() as f64,
+        "following {following} of {} ticks: {modes:?}",
+        a.ticks.len()
+    );
+    let d = command_differences(&a.ticks);
+    for (i, (median, p95, _)) in d.iter().enumerate().take(3) {
+        assert!(
+            *median < 0.002 && *p95 < 0.01,
+            "v{}: |replayed − recorded| median {median} p95 {p95} m/s",
+            ["x", "y", "z"][i]
+        );
+    }
+}
