@@ -37,7 +37,8 @@ run "$tmp/install.log" config/install.sh --binary "$binary" --destdir "$stage"
 [ -s "$tmp/install.log" ] && { cat "$tmp/install.log" >&2; fail "install.sh into an empty DESTDIR printed something"; }
 for f in usr/bin/plyfollow etc/plyfollow/plyfollow.toml \
     usr/share/plyfollow/models/plyfollow-compact/model.toml \
-    usr/share/plyfollow/urscript/plyfollow_follower.script; do
+    usr/share/plyfollow/urscript/plyfollow_follower.script \
+    usr/share/plyfollow/foxglove/plyfollow.json; do
     [ -f "$stage/$f" ] || fail "install.sh did not stage /$f"
 done
 [ -d "$stage/etc/plyfollow/certs" ] || fail "install.sh did not stage /etc/plyfollow/certs"

@@ -10,6 +10,7 @@
 #   PREFIX/lib/systemd/system/plyfollow*.{service,target}  the units (config/systemd/)
 #   PREFIX/share/plyfollow/models/plyfollow-compact/       the shipped model
 #   PREFIX/share/plyfollow/urscript/plyfollow_follower.script  the follower program for the controller
+#   PREFIX/share/plyfollow/foxglove/plyfollow.json      the live view's Foxglove layout
 #   PREFIX/share/doc/plyfollow/README.md         config/systemd/README.md
 #   /etc/plyfollow/plyfollow.toml                config/plyfollow.toml, perception.model made absolute
 #   /etc/plyfollow/zenoh/*.json5                 config/zenoh/*.json5, where the repository has them
@@ -80,10 +81,11 @@ done
 # Read-only data: the model (copied whole: the card, the ONNX members and the evaluation that
 # documents them), the URScript follower, the installation notes.
 rm -rf "$root$share/models/$model_name"
-install -d "$root$share/models" "$root$share/urscript" "$root$prefix/share/doc/plyfollow"
+install -d "$root$share/models" "$root$share/urscript" "$root$share/foxglove" "$root$prefix/share/doc/plyfollow"
 cp -R "$repo/models/$model_name" "$root$share/models/$model_name"
 chmod -R u=rwX,go=rX "$root$share/models/$model_name"
 install -m 0644 "$repo/config/urscript/plyfollow_follower.script" "$root$share/urscript/"
+install -m 0644 "$repo/config/foxglove/plyfollow.json" "$root$share/foxglove/"
 install -m 0644 "$repo/config/systemd/README.md" "$root$prefix/share/doc/plyfollow/README.md"
 
 # The configuration. perception.model in the repository is relative to the TOML file

@@ -224,13 +224,14 @@ impl Topic {
 
     /// The key's tail (the key without `plyfollow/<cell>/`).
     pub fn tail(self) -> &'static str {
+        use plyfollow_io::keys::tail;
         match self {
-            Topic::Truth => "sim/truth",
-            Topic::Estimate => "perception/estimate",
-            Topic::Command => "control/command",
-            Topic::Status => "control/status",
-            Topic::RobotState => "robot/state",
-            Topic::Depth => "camera/depth",
+            Topic::Truth => tail::SIM_TRUTH,
+            Topic::Estimate => tail::PERCEPTION_ESTIMATE,
+            Topic::Command => tail::CONTROL_COMMAND,
+            Topic::Status => tail::CONTROL_STATUS,
+            Topic::RobotState => tail::ROBOT_STATE,
+            Topic::Depth => tail::CAMERA_DEPTH,
         }
     }
 

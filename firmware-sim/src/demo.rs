@@ -4,7 +4,6 @@
 use std::fmt::Write as _;
 use std::path::Path;
 
-use plotters::prelude::*;
 use plyfollow_core::{Axis, Deformation, Mode};
 use plyfollow_io::Stats;
 use serde::Serialize;
@@ -236,161 +235,74 @@ impl Summary {
 /// Why the plot could not be drawn.
 #[derive(Debug, Error)]
 pub enum PlotError {
-    /// Drawing failed.
+    /// Drawing or writing the PNG failed.
     #[error("drawing the plot")]
     Draw(#[source] Box<dyn std::error::Error + Send + Sync>),
-    /// Writing the PNG failed.
-    #[error("writing {}", .path.display())]
-    Write {
-        /// The file.
-        path: std::path::PathBuf,
-        /// The operating system's error.
-        source: std::io::Error,
-    },
-}
-
-/// One line of a panel: its legend, its points, its colour index, dashed or not.
-type Series = (String, Vec<(f64, f64)>, usize, bool);
-
-fn draw_err<E: std::error::Error + Send + Sync + 'static>(e: E) -> PlotError {
-    PlotError::Draw(Box::new(e))
 }
 
 /// Draws the run: true vs estimated deformation (translations, rotations) and the commanded
 /// twist, over time, into a PNG.
 pub fn plot(r: &Record, title: &str, reference: Deformation, path: &Path) -> Result<(), PlotError> {
-    // Registering twice is harmless (the map entry is replaced).
-    plyfollow_tools::plot::register_font().map_err(|e| PlotError::Draw(e.into()))?;
-    let (w, h) = (1200u32, 1000u32);
-    let mut buf = vec![0u8; (w * h * 3) as usize];
-    {
-        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
-        root.fill(&WHITE).map_err(draw_err)?;
-        let root = root.titled(title, ("sans-serif", 22)).map_err(draw_err)?;
-        let areas = root.split_evenly((3, 1));
-        let t_end = r
-            .truth
-            .last()
-            .map(|t| t.0)
-            .unwrap_or(1.0)
-            .max(r.commands.last().map(|c| c.0).unwrap_or(1.0))
-            .max(1.0);
-        let colours = [RED, BLUE, RGBColor(0, 150, 0), MAGENTA, RGBColor(230, 140, 0)];
-        let panel = |area: &DrawingArea<BitMapBackend, plotters::coord::Shift>,
-                     caption: &str,
-                     ylabel: &str,
-                     series: Vec<Series>|
-         -> Result<(), PlotError> {
-            let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-            for (_, pts, _, _) in &series {
-                for &(_, y) in pts {
-                    lo = lo.min(y);
-                    hi = hi.max(y);
-                }
-            }
-            if !lo.is_finite() {
-                (lo, hi) = (-1.0, 1.0);
-            }
-            let pad = ((hi - lo) * 0.08).max(1e-3);
-            let mut chart = ChartBuilder::on(area)
-                .caption(caption, ("sans-serif", 18))
-                .margin(8)
-                .x_label_area_size(32)
-                .y_label_area_size(64)
-                .build_cartesian_2d(0.0..t_end, (lo - pad)..(hi + pad))
-                .map_err(draw_err)?;
-            chart
-                .configure_mesh()
-                .x_desc("time, s")
-                .y_desc(ylabel)
-                .label_style(("sans-serif", 13))
-                .draw()
-                .map_err(draw_err)?;
-            for (name, pts, colour, dashed) in series {
-                let c: RGBAColor = colours[colour % colours.len()].to_rgba();
-                let style = ShapeStyle::from(c).stroke_width(if dashed { 1 } else { 2 });
-                let drawn = if dashed {
-                    chart.draw_series(DashedLineSeries::new(pts, 4, 3, style))
-                } else {
-                    chart.draw_series(LineSeries::new(pts, style))
-                }
-                .map_err(draw_err)?;
-                drawn
-                    .label(name)
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)));
-            }
-            chart
-                .configure_series_labels()
-                .background_style(WHITE.mix(0.85))
-                .border_style(BLACK)
-                .label_font(("sans-serif", 13))
-                .position(SeriesLabelPosition::UpperRight)
-                .draw()
-                .map_err(draw_err)?;
-            Ok(())
-        };
-        let truth = |i: usize, k: f64| -> Vec<(f64, f64)> {
-            r.truth
-                .iter()
-                .map(|(t, d)| (*t, (d.to_array()[i] - reference_at(r, *t, reference).to_array()[i]) * k))
-                .collect()
-        };
-        let est = |i: usize, k: f64| -> Vec<(f64, f64)> {
-            r.estimates
-                .iter()
-                .map(|(t, _, e)| (*t, (e.value.to_array()[i] - reference_at(r, *t, reference).to_array()[i]) * k))
-                .collect()
-        };
-        let mut s1 = Vec::new();
-        for (i, n) in ["x", "y", "z"].iter().enumerate() {
-            s1.push((format!("{n} true"), truth(i, 1e3), i, false));
-            s1.push((format!("{n} estimated"), est(i, 1e3), i, true));
-        }
-        panel(
-            &areas[0],
-            "deformation − reference: translation (solid: true, dashed: estimated)",
-            "mm",
-            s1,
-        )?;
-        let mut s2 = Vec::new();
-        for (j, n) in ["ry", "rz"].iter().enumerate() {
-            s2.push((format!("{n} true"), truth(3 + j, 1f64.to_degrees()), 3 + j, false));
-            s2.push((format!("{n} estimated"), est(3 + j, 1f64.to_degrees()), 3 + j, true));
-        }
-        panel(
-            &areas[1],
-            "deformation − reference: rotation (solid: true, dashed: estimated)",
-            "degrees",
-            s2,
-        )?;
-        let mut s3 = Vec::new();
-        for (i, n) in ["vx", "vy", "vz"].iter().enumerate() {
-            s3.push((
-                format!("{n} mm/s"),
-                r.commands.iter().map(|(t, c)| (*t, c.twist[i] * 1e3)).collect(),
-                i,
-                false,
-            ));
-        }
-        for (j, n) in ["wx", "wy", "wz"].iter().enumerate() {
-            s3.push((
-                format!("{n} mrad/s"),
-                r.commands.iter().map(|(t, c)| (*t, c.twist[3 + j] * 1e3)).collect(),
-                3 + (j % 2),
-                true,
-            ));
-        }
-        panel(&areas[2], "commanded twist, base frame", "mm/s · mrad/s", s3)?;
-        root.present().map_err(draw_err)?;
+    use plyfollow_io::plot::{Line, Panel, time_series};
+    let truth = |i: usize, k: f64| -> Vec<(f64, f64)> {
+        r.truth
+            .iter()
+            .map(|(t, d)| (*t, (d.to_array()[i] - reference_at(r, *t, reference).to_array()[i]) * k))
+            .collect()
+    };
+    let est = |i: usize, k: f64| -> Vec<(f64, f64)> {
+        r.estimates
+            .iter()
+            .map(|(t, _, e)| (*t, (e.value.to_array()[i] - reference_at(r, *t, reference).to_array()[i]) * k))
+            .collect()
+    };
+    let line = |name: String, points: Vec<(f64, f64)>, colour: usize, dashed: bool| Line {
+        name,
+        points,
+        colour,
+        dashed,
+    };
+    let mut s1 = Vec::new();
+    for (i, n) in ["x", "y", "z"].iter().enumerate() {
+        s1.push(line(format!("{n} true"), truth(i, 1e3), i, false));
+        s1.push(line(format!("{n} estimated"), est(i, 1e3), i, true));
     }
-    write_rgb_png(path, w, h, &buf)
-}
-
-fn write_rgb_png(path: &Path, w: u32, h: u32, rgb: &[u8]) -> Result<(), PlotError> {
-    plyfollow_tools::plot::write_rgb_png(path, w, h, rgb).map_err(|source| PlotError::Write {
-        path: path.to_owned(),
-        source,
-    })
+    let mut s2 = Vec::new();
+    for (j, n) in ["ry", "rz"].iter().enumerate() {
+        s2.push(line(format!("{n} true"), truth(3 + j, 1f64.to_degrees()), 3 + j, false));
+        s2.push(line(format!("{n} estimated"), est(3 + j, 1f64.to_degrees()), 3 + j, true));
+    }
+    let mut s3 = Vec::new();
+    for (i, n) in ["vx", "vy", "vz"].iter().enumerate() {
+        s3.push(line(
+            format!("{n} mm/s"),
+            r.commands.iter().map(|(t, c)| (*t, c.twist[i] * 1e3)).collect(),
+            i,
+            false,
+        ));
+    }
+    for (j, n) in ["wx", "wy", "wz"].iter().enumerate() {
+        let pts = r.commands.iter().map(|(t, c)| (*t, c.twist[3 + j] * 1e3)).collect();
+        s3.push(line(format!("{n} mrad/s"), pts, 3 + (j % 2), true));
+    }
+    let panels = [
+        Panel {
+            caption: "deformation − reference: translation (solid: true, dashed: estimated)".into(),
+            ylabel: "mm".into(),
+            lines: s1,
+        },
+        Panel {
+            caption: "deformation − reference: rotation (solid: true, dashed: estimated)".into(),
+            ylabel: "degrees".into(),
+            lines: s2,
+        },
+        Panel {
+            caption: "commanded twist, base frame".into(),
+            ylabel: "mm/s · mrad/s".into(),
+            lines: s3,
+        },
+    ];
+    time_series(path, title, &panels, 1200, 1000).map_err(|e| PlotError::Draw(e.into()))
 }
 
 /// Why the demo failed.

@@ -632,7 +632,7 @@ impl VirtualCell {
         if self.mcap.is_some()
             && let Ok(bytes) = serde_json::to_vec(&cmd)
         {
-            self.record_mcap("control/operator", &bytes);
+            self.record_mcap(plyfollow_io::keys::tail::CONTROL_OPERATOR, &bytes);
         }
         self.send(Node::Control, Payload::Operator(cmd));
     }

@@ -21,6 +21,34 @@ pub enum KeyError {
     },
 }
 
+/// The keys' tails: what follows `plyfollow/<cell>/` (recordings name their topics by them).
+pub mod tail {
+    /// `camera/depth`.
+    pub const CAMERA_DEPTH: &str = "camera/depth";
+    /// `camera/status`.
+    pub const CAMERA_STATUS: &str = "camera/status";
+    /// `camera/mask`.
+    pub const CAMERA_MASK: &str = "camera/mask";
+    /// `perception/estimate`.
+    pub const PERCEPTION_ESTIMATE: &str = "perception/estimate";
+    /// `perception/status`.
+    pub const PERCEPTION_STATUS: &str = "perception/status";
+    /// `robot/state`.
+    pub const ROBOT_STATE: &str = "robot/state";
+    /// `control/command`.
+    pub const CONTROL_COMMAND: &str = "control/command";
+    /// `control/status`.
+    pub const CONTROL_STATUS: &str = "control/status";
+    /// `control/operator`.
+    pub const CONTROL_OPERATOR: &str = "control/operator";
+    /// `sim/truth`.
+    pub const SIM_TRUTH: &str = "sim/truth";
+    /// `sim/unlock`.
+    pub const SIM_UNLOCK: &str = "sim/unlock";
+    /// `sim/fault`.
+    pub const SIM_FAULT: &str = "sim/fault";
+}
+
 /// The key expressions of one cell, under the prefix `plyfollow/<cell>`.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Keys {
@@ -60,51 +88,51 @@ impl Keys {
 
     /// Depth frames (`DepthFrame`, binary).
     pub fn camera_depth(&self) -> String {
-        self.key("camera/depth")
+        self.key(tail::CAMERA_DEPTH)
     }
     /// The camera source's status (`CameraStatus` JSON).
     pub fn camera_status(&self) -> String {
-        self.key("camera/status")
+        self.key(tail::CAMERA_STATUS)
     }
     /// Segmentation hints (`MaskHint` JSON).
     pub fn camera_mask(&self) -> String {
-        self.key("camera/mask")
+        self.key(tail::CAMERA_MASK)
     }
     /// Deformation estimates (`Estimate` JSON).
     pub fn perception_estimate(&self) -> String {
-        self.key("perception/estimate")
+        self.key(tail::PERCEPTION_ESTIMATE)
     }
     /// The perception node's status (`PerceptionStatus` JSON).
     pub fn perception_status(&self) -> String {
-        self.key("perception/status")
+        self.key(tail::PERCEPTION_STATUS)
     }
     /// The robot's state (`RobotState` JSON).
     pub fn robot_state(&self) -> String {
-        self.key("robot/state")
+        self.key(tail::ROBOT_STATE)
     }
     /// The control node's twist commands (`TwistCommand` JSON).
     pub fn control_command(&self) -> String {
-        self.key("control/command")
+        self.key(tail::CONTROL_COMMAND)
     }
     /// The control node's status (`ControlStatus` JSON).
     pub fn control_status(&self) -> String {
-        self.key("control/status")
+        self.key(tail::CONTROL_STATUS)
     }
     /// Operator commands (`OperatorCommand` JSON).
     pub fn control_operator(&self) -> String {
-        self.key("control/operator")
+        self.key(tail::CONTROL_OPERATOR)
     }
     /// The simulator's true deformation state (`SimTruth` JSON).
     pub fn sim_truth(&self) -> String {
-        self.key("sim/truth")
+        self.key(tail::SIM_TRUTH)
     }
     /// Simulator only: a put here unlocks the emulated robot's protective stop.
     pub fn sim_unlock(&self) -> String {
-        self.key("sim/unlock")
+        self.key(tail::SIM_UNLOCK)
     }
     /// Simulator only: a put of a fault (JSON) here injects it now.
     pub fn sim_fault(&self) -> String {
-        self.key("sim/fault")
+        self.key(tail::SIM_FAULT)
     }
     /// The liveliness token of node `node`.
     pub fn alive(&self, node: &str) -> String {

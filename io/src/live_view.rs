@@ -93,12 +93,16 @@ impl Relay {
         let meta = PartialMetadata::with_log_time(log_ns);
         match format::channel_kind(tail) {
             ChannelKind::DepthImage => {
-                let Ok((bytes, _)) = format::depth_to_raw_image(payload) else {
-                    return;
-                };
-                let (name, enc, data, msg_enc) = &self.raw_image;
-                let schema = Schema::new(name.clone(), enc.clone(), data.clone());
-                if let Some(c) = self.channel(&format::topic_of(tail), schema, msg_enc) {
+                let topic = format::topic_of(tail);
+                let known = lock(&self.channels).get(&topic).cloned();
+                let chan = known.or_else(|| {
+                    let (name, enc, data, msg_enc) = &self.raw_image;
+                    self.channel(&topic, Schema::new(name.clone(), enc.clone(), data.clone()), msg_enc)
+                });
+                // The conversion copies the frame: only for a viewer that is subscribed.
+                if let Some(c) = chan.filter(|c| c.has_sinks())
+                    && let Ok((bytes, _)) = format::depth_to_raw_image(payload)
+                {
                     c.log_with_meta(&bytes, meta);
                 }
             }
@@ -124,12 +128,12 @@ impl Relay {
 
     fn derive(&self, tail: &str, payload: &[u8], log_ns: u64) {
         match tail {
-            "control/status" => {
+            crate::keys::tail::CONTROL_STATUS => {
                 if let Ok(s) = serde_json::from_slice::<ControlStatus>(payload) {
                     *lock(&self.reference) = s.reference;
                 }
             }
-            "perception/estimate" => {
+            crate::keys::tail::PERCEPTION_ESTIMATE => {
                 let Ok(e) = serde_json::from_slice::<Estimate>(payload) else {
                     return;
                 };

@@ -26,13 +26,16 @@ pub fn write_rgb_png(path: &Path, w: u32, h: u32, rgb: &[u8]) -> std::io::Result
     writer.finish().map_err(std::io::Error::other)
 }
 
-/// One line of a panel: its legend, its points `(t, y)`, dashed or not.
+/// One line of a panel: its legend, its points `(t, y)`, its colour, dashed or not.
 pub struct Line {
     /// Legend text.
     pub name: String,
     /// Points, time in seconds.
     pub points: Vec<(f64, f64)>,
-    /// Drawn dashed (a reference, a recording) rather than solid.
+    /// Index into the palette (red, blue, green, magenta, orange, black; wraps around): two
+    /// lines of one quantity (true and estimated, replayed and recorded) share one.
+    pub colour: usize,
+    /// Drawn dashed (an estimate, a recording) rather than solid.
     pub dashed: bool,
 }
 
@@ -85,8 +88,8 @@ pub fn time_series(path: &Path, title: &str, panels: &[Panel], w: u32, h: u32) -
                 .label_style(("sans-serif", 13))
                 .draw()
                 .map_err(|x| e(&x))?;
-            for (i, line) in panel.lines.iter().enumerate() {
-                let c: RGBAColor = colours[i % colours.len()].to_rgba();
+            for line in &panel.lines {
+                let c: RGBAColor = colours[line.colour % colours.len()].to_rgba();
                 let style = ShapeStyle::from(c).stroke_width(if line.dashed { 1 } else { 2 });
                 let pts = line.points.iter().copied().filter(|p| p.1.is_finite());
                 let drawn = if line.dashed {

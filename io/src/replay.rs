@@ -21,7 +21,7 @@ use zenoh::bytes::Encoding;
 use crate::config::Loaded;
 use crate::control::{ControlLoop, ControlOptions};
 use crate::estimator::Estimator;
-use crate::keys::Keys;
+use crate::keys::{Keys, tail};
 use crate::msg::control::{OperatorCommand, TwistCommand};
 use crate::msg::depth::DEPTH_FRAME_ENCODING;
 use crate::msg::estimate::Estimate;
@@ -32,7 +32,7 @@ use crate::record::frames::{ImageChannel, frame_of, image_channel};
 use crate::record::{McapFile, ReadEnd, ReadError};
 
 /// Keys a live replay never publishes: they act on a cell.
-pub const NEVER_REPLAYED: [&str; 4] = ["control/command", "control/operator", "sim/unlock", "sim/fault"];
+pub const NEVER_REPLAYED: [&str; 4] = [tail::CONTROL_COMMAND, tail::CONTROL_OPERATOR, tail::SIM_UNLOCK, tail::SIM_FAULT];
 
 /// A replay that cannot run.
 #[derive(Debug, Error)]
@@ -321,7 +321,7 @@ pub fn replay_offline(
     file.for_each(|m| {
         t0.get_or_insert(m.log_time);
         match format::tail_of(m.topic) {
-            Some("perception/estimate") => {
+            Some(tail::PERCEPTION_ESTIMATE) => {
                 if let Ok(e) = serde_json::from_slice::<Estimate>(m.data) {
                     recorded_estimates.insert(e.frame_seq, (m.log_time, e));
                 }
@@ -395,7 +395,7 @@ pub fn replay_offline(
         // The ticks up to this message's instant run without it (a message that arrives as a
         // tick runs is that tick's too late).
         engine.ticks_before(at + 1);
-        let tail = format::tail_of(m.topic).unwrap_or("");
+        let key_tail = format::tail_of(m.topic).unwrap_or("");
         match router.route(m, &[], 0) {
             Route::Put(DEPTH_TAIL, _, bytes) => {
                 let seq = crate::msg::depth::DepthFrame::decode(&bytes).map(|f| f.seq).unwrap_or(0);
@@ -416,7 +416,7 @@ pub fn replay_offline(
                     recorded,
                 });
             }
-            Route::PutTail(_, bytes) if tail == "robot/state" => {
+            Route::PutTail(_, bytes) if key_tail == tail::ROBOT_STATE => {
                 if let Ok(s) = serde_json::from_slice::<RobotState>(&bytes) {
                     engine.report.robot_states += 1;
                     let _ = engine.ports.receive_robot_state(&s, t0_us + at, instant(at));
@@ -428,13 +428,13 @@ pub fn replay_offline(
             }
             _ => {}
         }
-        match tail {
-            "control/command" => {
+        match key_tail {
+            tail::CONTROL_COMMAND => {
                 if let Ok(c) = serde_json::from_slice::<TwistCommand>(m.data) {
                     engine.recorded_cmd = Some(c);
                 }
             }
-            "control/operator" => {
+            tail::CONTROL_OPERATOR => {
                 if let Ok(c) = serde_json::from_slice::<OperatorCommand>(m.data) {
                     engine.report.operator_commands += 1;
                     engine.ports.push_operator(instant(at), c.into());

@@ -13,7 +13,7 @@ pub const PROFILE: &str = "plyfollow";
 /// The name of the metadata record that describes a recording.
 pub const METADATA_NAME: &str = "plyfollow";
 /// The key tail of depth frames.
-pub const DEPTH_TAIL: &str = "camera/depth";
+pub const DEPTH_TAIL: &str = crate::keys::tail::CAMERA_DEPTH;
 
 /// How a key's messages are written.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -186,18 +186,19 @@ fn infer(v: &Value) -> Value {
 
 /// The message type a key tail carries (the schema's title), from docs/design.md §4.1.
 pub fn message_type(tail: &str) -> &'static str {
+    use crate::keys::tail as t;
     match tail {
-        "camera/mask" => "plyfollow.MaskHint",
-        "camera/status" => "plyfollow.CameraStatus",
-        "perception/estimate" => "plyfollow.Estimate",
-        "perception/status" => "plyfollow.PerceptionStatus",
-        "robot/state" => "plyfollow.RobotState",
-        "control/command" => "plyfollow.TwistCommand",
-        "control/status" => "plyfollow.ControlStatus",
-        "control/operator" => "plyfollow.OperatorCommand",
-        "sim/truth" => "plyfollow.SimTruth",
-        "sim/fault" => "plyfollow.SimFault",
-        "sim/unlock" => "plyfollow.SimUnlock",
+        t::CAMERA_MASK => "plyfollow.MaskHint",
+        t::CAMERA_STATUS => "plyfollow.CameraStatus",
+        t::PERCEPTION_ESTIMATE => "plyfollow.Estimate",
+        t::PERCEPTION_STATUS => "plyfollow.PerceptionStatus",
+        t::ROBOT_STATE => "plyfollow.RobotState",
+        t::CONTROL_COMMAND => "plyfollow.TwistCommand",
+        t::CONTROL_STATUS => "plyfollow.ControlStatus",
+        t::CONTROL_OPERATOR => "plyfollow.OperatorCommand",
+        t::SIM_TRUTH => "plyfollow.SimTruth",
+        t::SIM_FAULT => "plyfollow.SimFault",
+        t::SIM_UNLOCK => "plyfollow.SimUnlock",
         _ => "plyfollow.Json",
     }
 }

@@ -289,7 +289,9 @@ impl<W: Write + Seek> McapSink<W> {
 enum Item {
     Message {
         tail: String,
-        payload: Vec<u8>,
+        /// Zenoh's buffer, shared with the sample: the copy into contiguous bytes happens on
+        /// the writer thread, not in the Zenoh callback.
+        payload: zenoh::bytes::ZBytes,
         log_ns: u64,
         publish_ns: u64,
     },
@@ -306,7 +308,7 @@ pub struct RecordQueue {
 
 impl RecordQueue {
     /// Queues one message; a full queue drops it and counts it.
-    pub fn push(&self, tail: &str, payload: Vec<u8>, log_ns: u64, publish_ns: u64) {
+    pub fn push(&self, tail: &str, payload: zenoh::bytes::ZBytes, log_ns: u64, publish_ns: u64) {
         let item = Item::Message {
             tail: tail.to_owned(),
             payload,
@@ -380,7 +382,7 @@ impl Recorder {
                         .duration_since(std::time::UNIX_EPOCH)
                         .map_or(log_ns, |d| d.as_nanos() as u64)
                 });
-                queue.push(tail, sample.payload().to_bytes().into_owned(), log_ns, publish_ns);
+                queue.push(tail, sample.payload().clone(), log_ns, publish_ns);
             })
             .await
             .map_err(|source| RecordError::Subscribe { key: key.clone(), source })?;
@@ -422,6 +424,7 @@ fn drain(
     flush_every: Duration,
 ) -> Result<RecordReport, RecordError> {
     let mut failed: Option<RecordError> = None;
+    let mut last_progress = Instant::now();
     loop {
         match rx.recv_timeout(flush_every) {
             Ok(Item::End) | Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
@@ -432,7 +435,7 @@ fn drain(
                 publish_ns,
             }) => {
                 if failed.is_none()
-                    && let Err(e) = sink.write(&tail, &payload, log_ns, publish_ns)
+                    && let Err(e) = sink.write(&tail, &payload.to_bytes(), log_ns, publish_ns)
                 {
                     warn!("recorder: {}; further messages are dropped", crate::error_report(&e));
                     failed = Some(e);
@@ -451,9 +454,13 @@ fn drain(
                 }
             }
         }
-        let mut w = lock(written);
-        *w = sink.report().clone();
-        w.dropped = dropped.load(Ordering::Relaxed);
+        // The progress a caller sees, twice a second (a copy of the per-topic counts).
+        if last_progress.elapsed() >= Duration::from_millis(500) {
+            last_progress = Instant::now();
+            let mut w = lock(written);
+            *w = sink.report().clone();
+            w.dropped = dropped.load(Ordering::Relaxed);
+        }
     }
     if let Some(e) = failed {
         return Err(e);

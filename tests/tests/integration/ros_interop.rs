@@ -433,3 +433,18 @@ async fn foxgloves_client_sees_every_channel_of_the_live_view_and_cannot_publish
     assert_eq!(*operator_heard.lock().unwrap(), 0, "something reached control/operator");
     let _ = session.close().await;
 }
+
+/// The model card's `[camera]` is the camera the training frames were rendered with: the one
+/// config/sim.toml configures (a camera source refuses any other).
+#[test]
+fn the_shipped_cards_camera_is_the_simulators() {
+    let card = plyfollow_io::estimator::ModelCard::read(&root().join("models/plyfollow-compact")).unwrap();
+    let c = card.camera.expect("models/plyfollow-compact/model.toml has no [camera]");
+    let sim = plyfollow_world::config::SimConfig::load(&root().join("config/sim.toml"))
+        .unwrap()
+        .intrinsics;
+    assert_eq!(
+        (c.width, c.height, c.fx, c.fy, c.cx, c.cy),
+        (sim.width, sim.height, sim.fx, sim.fy, sim.cx, sim.cy)
+    );
+}

@@ -32,6 +32,20 @@ pub fn run(cmd: ConfigCmd) -> anyhow::Result<ExitCode> {
                 "MISSING: `plyfollow run` with perception will fail".to_owned()
             };
             println!("  perception  model {} ({model})", l.model_dir.display());
+            let card = plyfollow_io::estimator::ModelCard::read(&l.model_dir).ok();
+            if let Some(o) = l.camera_options(card.as_ref()) {
+                let cam = match o.rules.expected {
+                    Some(c) => format!(
+                        "the model's camera {}×{}, fx {} fy {} cx {} cy {}",
+                        c.width, c.height, c.fx, c.fy, c.cx, c.cy
+                    ),
+                    None => "the model card names no camera: size and intrinsics unchecked".to_owned(),
+                };
+                println!(
+                    "  camera      images on {} · camera_info on {} · {cam}",
+                    o.image_key, o.camera_info_key
+                );
+            }
             println!(
                 "  control     {:.1} Hz · commands valid {} ms · status {} Hz",
                 1e6 / c.core.control_period_us.micros as f64,

@@ -231,21 +231,29 @@ fn frame_mm(frame: &plyfollow_io::DepthFrame) -> Vec<u16> {
 
 fn draw_bag(path: &Path, title: &str, rows: &[(f64, Deformation)]) -> anyhow::Result<()> {
     use plyfollow_io::plot::{Line, Panel, time_series};
-    let series = |name: &str, k: f64, f: fn(&Deformation) -> f64| Line {
+    let series = |name: &str, colour: usize, k: f64, f: fn(&Deformation) -> f64| Line {
         name: name.to_owned(),
         points: rows.iter().map(|(t, d)| (*t, f(d) * k)).collect(),
+        colour,
         dashed: false,
     };
     let panels = vec![
         Panel {
             caption: "translation of H in R".into(),
             ylabel: "mm".into(),
-            lines: vec![series("x", 1e3, |d| d.x), series("y", 1e3, |d| d.y), series("z", 1e3, |d| d.z)],
+            lines: vec![
+                series("x", 0, 1e3, |d| d.x),
+                series("y", 1, 1e3, |d| d.y),
+                series("z", 2, 1e3, |d| d.z),
+            ],
         },
         Panel {
             caption: "rotation of H in R".into(),
             ylabel: "degrees".into(),
-            lines: vec![series("ry", 1f64.to_degrees(), |d| d.ry), series("rz", 1f64.to_degrees(), |d| d.rz)],
+            lines: vec![
+                series("ry", 3, 1f64.to_degrees(), |d| d.ry),
+                series("rz", 4, 1f64.to_degrees(), |d| d.rz),
+            ],
         },
     ];
     time_series(path, title, &panels, 1200, 800).map_err(anyhow::Error::msg)

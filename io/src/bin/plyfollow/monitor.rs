@@ -41,6 +41,7 @@ struct View {
     robot: Option<(Instant, RobotState)>,
     robot_count: u64,
     perception: Option<(Instant, PerceptionStatus)>,
+    camera: Option<(Instant, plyfollow_io::msg::camera::CameraStatus)>,
     estimate: Option<(Instant, Estimate)>,
     command: Option<(Instant, TwistCommand)>,
     malformed: u64,
@@ -77,6 +78,7 @@ fn render(v: &View, keys: &Keys) -> String {
         .join(" · ");
     let _ = writeln!(o, "nodes       {nodes}");
     render_control(&mut o, v);
+    render_camera(&mut o, v);
     render_perception(&mut o, v);
     render_estimate(&mut o, v);
     render_robot(&mut o, v);
@@ -170,6 +172,29 @@ fn render_control(o: &mut String, v: &View) {
 }
 
 /// The perception node's status.
+/// The camera source's line, when one runs (a simulated camera publishes no status).
+fn render_camera(o: &mut String, v: &View) {
+    if let Some((t, c)) = &v.camera {
+        let info = match c.camera_info_ok {
+            Some(true) => "camera_info ok",
+            Some(false) => "camera_info DIFFERS from the model's camera",
+            None => "no camera_info yet",
+        };
+        let _ = writeln!(
+            o,
+            "camera      {} · {:.1}/s · age {:.0} ms p50 · {info} · refused {} · {}",
+            c.image_key,
+            c.rate_hz,
+            c.age_ms.p50,
+            c.counters.refused(),
+            age(*t)
+        );
+        if let Some(e) = &c.last_error {
+            let _ = writeln!(o, "  problem   {e}");
+        }
+    }
+}
+
 fn render_perception(o: &mut String, v: &View) {
     match &v.perception {
         Some((t, p)) => {
@@ -317,6 +342,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         }
         sub!(keys.control_status(), ControlStatus, control);
         sub!(keys.perception_status(), PerceptionStatus, perception);
+        sub!(keys.camera_status(), plyfollow_io::msg::camera::CameraStatus, camera);
         sub!(keys.perception_estimate(), Estimate, estimate);
         sub!(keys.control_command(), TwistCommand, command);
         {

@@ -251,31 +251,33 @@ fn draw(path: &Path, title: &str, r: &OfflineReport) -> anyhow::Result<()> {
             })
             .collect()
     };
-    let pair = |name: &str, a: Vec<(f64, f64)>, b: Vec<(f64, f64)>| {
+    let pair = |name: &str, colour: usize, a: Vec<(f64, f64)>, b: Vec<(f64, f64)>| {
         vec![
             Line {
                 name: format!("{name} replayed"),
                 points: a,
+                colour,
                 dashed: false,
             },
             Line {
                 name: format!("{name} recorded"),
                 points: b,
+                colour,
                 dashed: true,
             },
         ]
     };
     let mut lin = Vec::new();
     for (i, n) in ["vx", "vy", "vz"].iter().enumerate() {
-        lin.extend(pair(n, cmd(i, 1e3, false), cmd(i, 1e3, true)));
+        lin.extend(pair(n, i, cmd(i, 1e3, false), cmd(i, 1e3, true)));
     }
     let mut rot = Vec::new();
     for (i, n) in [(4, "wy"), (5, "wz")] {
-        rot.extend(pair(n, cmd(i, 1f64.to_degrees(), false), cmd(i, 1f64.to_degrees(), true)));
+        rot.extend(pair(n, i - 1, cmd(i, 1f64.to_degrees(), false), cmd(i, 1f64.to_degrees(), true)));
     }
     let mut es = Vec::new();
     for (i, n) in ["x", "y", "z"].iter().enumerate() {
-        es.extend(pair(n, est(i, 1e3, false), est(i, 1e3, true)));
+        es.extend(pair(n, i, est(i, 1e3, false), est(i, 1e3, true)));
     }
     let panels = [
         Panel {
