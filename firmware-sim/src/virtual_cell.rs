@@ -640,10 +640,7 @@ impl VirtualCell {
     /// Records every message published from now on into `path` (an MCAP recording, as
     /// `plyfollow record` writes one, stamped with the virtual wall clock).
     pub fn record_to(&mut self, path: &std::path::Path) -> Result<(), plyfollow_io::record::RecordError> {
-        let options = plyfollow_io::record::RecordOptions {
-            cell: self.config.config.cell.clone(),
-            ..plyfollow_io::record::RecordOptions::default()
-        };
+        let options = plyfollow_io::record::RecordOptions::from_section(&self.config.config.record, &self.config.config.cell);
         self.mcap = Some(plyfollow_io::record::McapSink::create(path, &options)?);
         Ok(())
     }

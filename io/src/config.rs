@@ -188,7 +188,7 @@ impl Default for RecordSection {
     fn default() -> Self {
         RecordSection {
             chunk_kib: 4096,
-            zstd_level: 3,
+            zstd_level: 1,
             queue: 256,
         }
     }

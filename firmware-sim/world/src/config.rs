@@ -62,23 +62,15 @@ impl Default for SimConfig {
     }
 }
 
-/// The whole SIL file as the simulator reads it: plyfollow's tables are checked by
-/// `plyfollow_io::config` on the same text.
+/// The simulator's part of the SIL file: `cell` and `[sim]`. The other tables are plyfollow's
+/// own; `plyfollow_io::config` checks them, and refuses unknown top-level keys, on the same text
+/// ([`SimConfig::parse`]), so they are not listed (nor refused) here.
 #[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
 struct SilFile {
     #[serde(default = "default_cell")]
     cell: String,
     #[serde(default)]
     sim: SimConfig,
-    #[serde(default, rename = "ur")]
-    _ur: Option<toml::Value>,
-    #[serde(default, rename = "perception")]
-    _perception: Option<toml::Value>,
-    #[serde(default, rename = "control")]
-    _control: Option<toml::Value>,
-    #[serde(default, rename = "core")]
-    _core: Option<toml::Value>,
 }
 
 fn default_cell() -> String {

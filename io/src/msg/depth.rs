@@ -156,6 +156,42 @@ impl DepthFrame {
 
     /// Decodes a frame, checking every header field and the exact length.
     pub fn decode(bytes: &[u8]) -> Result<DepthFrame, FrameError> {
+        let h = FrameHeader::read(bytes)?;
+        let body = &bytes[HEADER_LEN..];
+        let pixels = if h.encoding == 1 {
+            DepthPixels::Millimetres(from_le(body, u16::from_le_bytes))
+        } else {
+            DepthPixels::Metres(from_le(body, f32::from_le_bytes))
+        };
+        Ok(DepthFrame {
+            seq: h.seq,
+            stamp_us: h.stamp_us,
+            width: h.width,
+            height: h.height,
+            pixels,
+        })
+    }
+}
+
+/// A frame's header, read and checked (with the exact length of its pixels) without copying
+/// them: the pixels are `bytes[HEADER_LEN..]`, little endian.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FrameHeader {
+    /// Sequence number.
+    pub seq: u64,
+    /// Exposure instant, UNIX µs.
+    pub stamp_us: u64,
+    /// Width, pixels.
+    pub width: u32,
+    /// Height, pixels.
+    pub height: u32,
+    /// 1 = 16UC1 millimetres, 2 = 32FC1 metres.
+    pub encoding: u8,
+}
+
+impl FrameHeader {
+    /// Reads the header of the frame `bytes` and checks that the rest is exactly its pixels.
+    pub fn read(bytes: &[u8]) -> Result<FrameHeader, FrameError> {
         let header: &[u8; HEADER_LEN] = bytes
             .get(..HEADER_LEN)
             .and_then(|h| h.try_into().ok())
@@ -175,9 +211,8 @@ impl DepthFrame {
             return Err(FrameError::UnknownEncoding { found: encoding });
         }
         let n = check_size(width, height)?;
-        let body = &bytes[HEADER_LEN..];
         let bpp = bytes_per_pixel(encoding);
-        if body.len() != n * bpp {
+        if bytes.len() - HEADER_LEN != n * bpp {
             return Err(FrameError::LengthMismatch {
                 width,
                 height,
@@ -186,17 +221,12 @@ impl DepthFrame {
                 found: bytes.len(),
             });
         }
-        let pixels = if encoding == 1 {
-            DepthPixels::Millimetres(from_le(body, u16::from_le_bytes))
-        } else {
-            DepthPixels::Metres(from_le(body, f32::from_le_bytes))
-        };
-        Ok(DepthFrame {
+        Ok(FrameHeader {
             seq,
             stamp_us,
             width,
             height,
-            pixels,
+            encoding,
         })
     }
 }

@@ -82,11 +82,8 @@ pub enum ImageCodecError {
 /// The `foxglove.RawImage` protobuf bytes of a published depth frame, and the frame's sequence
 /// number (as a `u32`: the MCAP message header's width).
 pub fn depth_to_raw_image(frame_bytes: &[u8]) -> Result<(Vec<u8>, u32), ImageCodecError> {
-    let frame = DepthFrame::decode(frame_bytes).map_err(ImageCodecError::Frame)?;
-    let (encoding, bpp) = match frame.pixels {
-        DepthPixels::Millimetres(_) => ("16UC1", 2),
-        DepthPixels::Metres(_) => ("32FC1", 4),
-    };
+    let frame = crate::msg::depth::FrameHeader::read(frame_bytes).map_err(ImageCodecError::Frame)?;
+    let (encoding, bpp) = if frame.encoding == 1 { ("16UC1", 2) } else { ("32FC1", 4) };
     // The pixels are the frame's own bytes after its header: little endian, row-major, as
     // RawImage's 16UC1 / 32FC1 are.
     let data = &frame_bytes[crate::msg::depth::HEADER_LEN..];

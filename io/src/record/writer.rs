@@ -42,7 +42,7 @@ impl Default for RecordOptions {
     fn default() -> Self {
         RecordOptions {
             chunk_bytes: 4 << 20,
-            zstd_level: 3,
+            zstd_level: 1,
             queue: 256,
             flush_every: Duration::from_secs(1),
             cell: crate::keys::DEFAULT_CELL.to_owned(),
@@ -159,6 +159,9 @@ impl<W: Write + Seek> McapSink<W> {
             .library(concat!("plyfollow ", env!("CARGO_PKG_VERSION")))
             .compression(compression)
             .compression_level(options.zstd_level.max(0) as u32)
+            // Compress on the recorder's own (background-priority) thread: zstd's worker threads
+            // (one per core by default) would compete with the control loop at normal priority.
+            .compression_threads(0)
             .chunk_size(Some(options.chunk_bytes))
             .create(w)
             .map_err(werr)?;

@@ -57,6 +57,40 @@ pub fn python_count(path: &Path) -> serde_json::Value {
     serde_json::from_slice(&out.stdout).unwrap()
 }
 
+/// Every `camera/depth` frame `session` receives for the cell `keys`, decoded.
+pub async fn frames_on(session: &zenoh::Session, keys: &Keys) -> (Arc<std::sync::Mutex<Vec<DepthFrame>>>, zenoh::pubsub::Subscriber<()>) {
+    let frames = Arc::new(std::sync::Mutex::new(Vec::<DepthFrame>::new()));
+    let f = frames.clone();
+    let sub = session
+        .declare_subscriber(keys.camera_depth())
+        .callback(move |s| f.lock().unwrap().push(DepthFrame::decode(&s.payload().to_bytes()).unwrap()))
+        .await
+        .unwrap();
+    (frames, sub)
+}
+
+/// Runs `plyfollow replay ARGS FILE` as a peer of `endpoint` (on a blocking thread), and checks
+/// that it succeeded; its stdout.
+pub async fn run_replay(args: &[&str], file: &Path, endpoint: &str) -> String {
+    let (args, file, endpoint): (Vec<String>, PathBuf, String) =
+        (args.iter().map(|a| a.to_string()).collect(), file.to_owned(), endpoint.to_owned());
+    let out = tokio::task::spawn_blocking(move || {
+        Command::new(plyfollow_bin())
+            .arg("replay")
+            .args(&args)
+            .arg(&file)
+            .args(["-m", "peer", "-e", &endpoint, "--no-multicast-scouting"])
+            .output()
+            .unwrap()
+    })
+    .await
+    .unwrap();
+    assert!(out.status.success(), "plyfollow replay: {}", String::from_utf8_lossy(&out.stderr));
+    // What was put last is still on its way.
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
 fn frame(seq: u64) -> Vec<u8> {
     DepthFrame {
         seq,
@@ -236,24 +270,13 @@ async fn replay_republishes_a_recording_but_never_what_acts_on_a_cell() {
         })
         .await
         .unwrap();
-    let out = tokio::task::spawn_blocking(move || {
-        Command::new(plyfollow_bin())
-            .args(["replay", "--speed", "4", "--cell", "replayed"])
-            .arg(&path)
-            .args(["-m", "peer", "-e", &endpoint, "--no-multicast-scouting"])
-            .output()
-            .unwrap()
-    })
-    .await
-    .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    tokio::time::sleep(Duration::from_millis(300)).await;
+    let stdout = run_replay(&["--speed", "4", "--cell", "replayed"], &path, &endpoint).await;
     let counts = counts.lock().unwrap().clone();
     let want: std::collections::BTreeMap<String, u64> = [("camera/depth", 20), ("control/status", 20), ("robot/state", 20)]
         .into_iter()
         .map(|(k, v)| (k.to_owned(), v))
         .collect();
-    assert_eq!(counts, want, "stdout: {}", String::from_utf8_lossy(&out.stdout));
+    assert_eq!(counts, want, "stdout: {stdout}");
     let _ = session.close().await;
 }
 

@@ -17,7 +17,7 @@ use plyfollow_io::ros::{CAMERA_INFO_TYPE, IMAGE_TYPE, KeyForm, ros_key};
 use plyfollow_io::{DepthFrame, DepthPixels, Keys, ZenohArgs};
 use plyfollow_tests::free_port;
 
-use crate::recording::{plyfollow_bin, python, root, temp_dir};
+use crate::recording::{frames_on, plyfollow_bin, python, root, run_replay, temp_dir};
 
 fn camera_options(form: KeyForm) -> CameraOptions {
     let card = plyfollow_io::estimator::ModelCard::read(&root().join("models/plyfollow-compact")).unwrap();
@@ -36,13 +36,7 @@ async fn camera_source_case(form: KeyForm, encoding: &str) {
     let endpoint = format!("tcp/127.0.0.1:{}", free_port().unwrap());
     let session = ZenohArgs::listen_on(&endpoint).open().await.unwrap();
     let keys = Keys::for_cell("ros-in").unwrap();
-    let frames = Arc::new(Mutex::new(Vec::<DepthFrame>::new()));
-    let f = frames.clone();
-    let _sub = session
-        .declare_subscriber(keys.camera_depth())
-        .callback(move |s| f.lock().unwrap().push(DepthFrame::decode(&s.payload().to_bytes()).unwrap()))
-        .await
-        .unwrap();
+    let (frames, _sub) = frames_on(&session, &keys).await;
     let node = CameraNode::start(&session, &keys, camera_options(form)).await.unwrap();
     let form_arg = if form == KeyForm::Bridge { "bridge" } else { "rmw_zenoh" };
     let enc = encoding.to_owned();
@@ -209,6 +203,9 @@ fn estimate_reads_a_rosbags_bag_as_it_reads_the_same_frames_as_pngs() {
             assert!((t - i as f64 / 30.0).abs() < 1e-6, "{encoding} frame {i}: t {t}");
         }
         assert!(std::fs::metadata(&plot).unwrap().len() > 10_000, "no plot");
+        if encoding == "16UC1" {
+            replay_bag_into_a_cell(&mcap, &dir);
+        }
         // The bag has two image-like topics only by name: camera_info is not an image.
         let out = Command::new(plyfollow_bin())
             .args(["estimate", "--model"])
@@ -295,6 +292,35 @@ fn cell_messages() -> (Vec<u8>, Vec<u8>, Vec<u8>, Vec<u8>) {
         j(serde_json::to_vec(&command)),
         j(serde_json::to_vec(&state)),
     )
+}
+
+/// `plyfollow replay` of the bag: its images arrive on `camera/depth` as the frames rendered.
+fn replay_bag_into_a_cell(mcap: &std::path::Path, dir: &std::path::Path) {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let endpoint = format!("tcp/127.0.0.1:{}", free_port().unwrap());
+        let session = ZenohArgs::listen_on(&endpoint).open().await.unwrap();
+        let keys = Keys::for_cell("bag-replay").unwrap();
+        let (frames, _sub) = frames_on(&session, &keys).await;
+        let stdout = run_replay(&["--fast", "--cell", "bag-replay", "--topic", "/depth/image_raw"], mcap, &endpoint).await;
+        let frames = frames.lock().unwrap().clone();
+        let npy = std::fs::read(dir.join("frames.npy")).unwrap();
+        let want: Vec<u16> = npyz::NpyFile::new(&npy[..]).unwrap().into_vec().unwrap();
+        assert_eq!(frames.len(), 4, "{stdout}");
+        for (i, f) in frames.iter().enumerate() {
+            let DepthPixels::Millimetres(p) = &f.pixels else {
+                panic!("frame {i} is not 16UC1")
+            };
+            let n = p.len();
+            assert_eq!(&p[..], &want[i * n..(i + 1) * n], "frame {i}");
+            assert_eq!(f.stamp_us, 1_765_000_000_000_000 + i as u64 * 1_000_000 / 30, "frame {i}");
+        }
+        let _ = session.close().await;
+    });
 }
 
 /// The fields a Foxglove layout path names, followed in a message (`a.b[2]` style).

@@ -169,15 +169,15 @@ fn offline(args: &Args, file: &McapFile) -> anyhow::Result<ExitCode> {
         r.operator_commands,
         r.latency.as_secs_f64() * 1e3
     )?;
-    let following = |f: &dyn Fn(&replay::OfflineTick) -> bool| r.ticks.iter().filter(|t| f(t)).count() as f64 / r.ticks.len().max(1) as f64;
+    let share =
+        |f: &dyn Fn(&replay::OfflineTick) -> bool| 100.0 * r.ticks.iter().filter(|t| f(t)).count() as f64 / r.ticks.len().max(1) as f64;
+    let moving = |c: &plyfollow_io::TwistCommand| c.twist.iter().any(|v| *v != 0.0);
     writeln!(
         o,
-        "  following: replayed {:.1} % of ticks, recorded {:.1} %",
-        100.0 * following(&|t| t.mode == plyfollow_core::Mode::Following),
-        100.0
-            * following(&|t| t
-                .recorded
-                .is_some_and(|c| c.mode == plyfollow_io::CommandMode::Follow && c.twist.iter().any(|v| *v != 0.0)))
+        "  the core following: {:.1} % of ticks; moving (a non-zero command): replayed {:.1} %, recorded {:.1} %",
+        share(&|t| t.mode == plyfollow_core::Mode::Following),
+        share(&|t| moving(&t.replayed)),
+        share(&|t| t.recorded.as_ref().is_some_and(moving))
     )?;
     writeln!(o, "  |replayed − recorded| command   median      p95      max")?;
     let d = replay::command_differences(&r.ticks);
@@ -204,6 +204,12 @@ fn offline(args: &Args, file: &McapFile) -> anyhow::Result<ExitCode> {
             v.sort_by(f64::total_cmp);
             writeln!(o, "    {name:<6} {:8.2} {:8.2}", v[v.len() / 2], v[v.len() - 1])?;
         }
+    }
+    if r.robot_states == 0 {
+        writeln!(
+            o,
+            "  the file has no robot/state (a camera's bag?): the core cannot follow without one; `plyfollow estimate --bag` gives the estimates frame by frame"
+        )?;
     }
     warn_cut_off(&args.file, Some(&r.end));
     if let Some(csv) = &args.csv {
