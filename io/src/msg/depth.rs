@@ -247,7 +247,7 @@ fn extend_le<T: IntoBytes + Immutable, const N: usize>(out: &mut Vec<u8>, pixels
 }
 
 /// The pixels of `body`, little-endian (its length already checked: a whole number of pixels).
-fn from_le<T: FromBytes + IntoBytes + Copy, const N: usize>(body: &[u8], from_le_bytes: fn([u8; N]) -> T) -> Vec<T> {
+pub(crate) fn from_le<T: FromBytes + IntoBytes + Copy, const N: usize>(body: &[u8], from_le_bytes: fn([u8; N]) -> T) -> Vec<T> {
     if cfg!(target_endian = "little") {
         let mut v = vec![T::new_zeroed(); body.len() / N];
         v.as_mut_bytes().copy_from_slice(body);

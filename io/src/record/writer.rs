@@ -472,3 +472,42 @@ fn drain(
     report.dropped = dropped.load(Ordering::Relaxed);
     Ok(report)
 }
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    /// A writer that cannot keep up drops, counts, and keeps what it wrote: every message is
+    /// either in the file or counted as dropped, and pushing never waits for the writer.
+    #[test]
+    fn a_full_queue_drops_and_counts_instead_of_blocking() {
+        let dir = std::env::temp_dir().join(format!("plyfollow-queue-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("q.mcap");
+        let options = RecordOptions {
+            queue: 2,
+            zstd_level: 3,
+            ..RecordOptions::default()
+        };
+        let rec = Recorder::start(&path, &options).unwrap();
+        let q = rec.queue().unwrap();
+        let payload = zenoh::bytes::ZBytes::from(serde_json::to_vec(&vec![0.5f64; 20_000]).unwrap());
+        let n = 2000u64;
+        for i in 0..n {
+            q.push("robot/state", payload.clone(), i, i);
+        }
+        let report = rec.stop().unwrap();
+        let written = report.messages.get("/robot/state").copied().unwrap_or(0);
+        assert!(
+            report.dropped > 0,
+            "a 2-message queue behind 2000 pushes dropped nothing: {report:?}"
+        );
+        assert_eq!(written + report.dropped, n, "{report:?}");
+        let file = crate::record::McapFile::open(&path).unwrap();
+        let (channels, end) = file.channels().unwrap();
+        assert_eq!(end, crate::record::ReadEnd::Complete);
+        assert_eq!(channels[0].messages, written);
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}

@@ -7,7 +7,7 @@
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use crate::msg::depth::{DepthFrame, DepthPixels, FrameError, MAX_PIXELS};
+use crate::msg::depth::{DepthFrame, DepthPixels, FrameError, MAX_PIXELS, from_le};
 
 /// `builtin_interfaces/msg/Time`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -287,17 +287,16 @@ impl Image<'_> {
             nanosec: self.header.stamp.nanosec,
         })?;
         let (row, step) = (row as usize, self.step as usize);
-        let rows = self.data.chunks_exact(step).map(|r| &r[..row]);
-        let pixels = if bytes_per_pixel == 2 {
-            DepthPixels::Millimetres(
-                rows.flat_map(|r| r.chunks_exact(2).map(|b| u16::from_le_bytes([b[0], b[1]])))
-                    .collect(),
-            )
+        // Unpadded rows (every driver measured) are one bulk copy; padded ones row by row.
+        let packed: std::borrow::Cow<[u8]> = if step == row {
+            std::borrow::Cow::Borrowed(self.data)
         } else {
-            DepthPixels::Metres(
-                rows.flat_map(|r| r.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])))
-                    .collect(),
-            )
+            std::borrow::Cow::Owned(self.data.chunks_exact(step).flat_map(|r| &r[..row]).copied().collect())
+        };
+        let pixels = if bytes_per_pixel == 2 {
+            DepthPixels::Millimetres(from_le(&packed, u16::from_le_bytes))
+        } else {
+            DepthPixels::Metres(from_le(&packed, f32::from_le_bytes))
         };
         let frame = DepthFrame {
             seq,

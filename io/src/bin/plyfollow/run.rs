@@ -40,7 +40,7 @@ pub struct Args {
     /// the configuration has a `[camera]` table).
     #[arg(long, value_enum, value_delimiter = ',')]
     nodes: Vec<Node>,
-    /// Record every key of the cell into DIR/<cell>-<UTC time>.mcap while the nodes run.
+    /// Record every key of the cell into `DIR/<cell>-<UTC time>.mcap` while the nodes run.
     #[arg(long, value_name = "DIR")]
     record: Option<PathBuf>,
     /// Stop after this many seconds (default: until Ctrl-C or SIGTERM).
