@@ -14,7 +14,8 @@ use crate::deform::{Axis, Deformation, PerAxis, PoseVec};
 use crate::filter::ErrorFilter;
 use crate::history::PoseHistory;
 use crate::limits::{Twist, limit_acceleration, limit_speed};
-use crate::params::{ParamError, Params};
+use crate::params::{Law, ParamError, Params};
+use crate::predict::GraspTracker;
 use crate::time::{Duration, Instant};
 use core::fmt;
 use heapless::Deque;
@@ -384,6 +385,10 @@ pub struct TickOutput {
     /// The newest estimate expressed in the robot's current frame (latency compensated when
     /// enabled).
     pub deformation: Option<Deformation>,
+    /// The predictive law's feedforward this tick, per axis of R (m/s, rad/s), after its dead
+    /// band and fade, before the limits; zero for the proportional law and whenever not
+    /// following.
+    pub feedforward: PerAxis,
 }
 
 /// Why an input was not used.
@@ -540,6 +545,9 @@ pub struct Controller {
     last_tick: Option<Instant>,
     command: Twist,
     filter: ErrorFilter,
+    /// The person's grasp motion in base (fed by every accepted estimate, used by
+    /// [`Law::Predictive`]).
+    tracker: GraspTracker,
     history: PoseHistory,
     robot: Option<RobotFlags>,
     robot_pose: Option<Isometry3<f64>>,
@@ -571,6 +579,7 @@ impl Controller {
             last_tick: None,
             command: Twist::ZERO,
             filter: ErrorFilter::new(&params.filter, params.control_period_us.as_secs_f64()),
+            tracker: GraspTracker::new(params.predictive, params.watchdog.hold_after_us),
             history: PoseHistory::new(),
             robot: None,
             robot_pose: None,
@@ -735,6 +744,8 @@ impl Controller {
 
     fn estimate_problem(&mut self, now: Instant, cause: FaultCause, reason: Rejection) {
         self.estimate_problem = Some(cause);
+        // What the person did is unknown until a valid estimate arrives: track afresh.
+        self.tracker.reset();
         self.reject_estimate(now, reason);
         if self.active() {
             self.latch(now, cause);
@@ -770,6 +781,9 @@ impl Controller {
             None
         };
         self.stats.estimates_accepted += 1;
+        if let Some(a) = &anchor {
+            self.tracker.update(est.captured, a);
+        }
         self.estimate = Some(HeldEstimate {
             captured: est.captured,
             value: est.value,
@@ -873,24 +887,54 @@ impl Controller {
         }
     }
 
-    /// The control law: filtered, dead-banded, proportional; returns the desired flange twist in
-    /// base and the dead-band mask.
-    fn control_law(&mut self, d: &Deformation, dt_s: f64) -> (Twist, u8) {
+    /// The deformation the law acts on, and the predictive law's feedforward in R's axes
+    /// (before its dead band): the newest estimate in the robot's current frame and no
+    /// feedforward for the proportional law; the tracked grasp predicted to `now`, in the
+    /// robot's current frame, and the velocity R needs to keep it, for the predictive law.
+    fn law_input(&self, now: Instant) -> Option<(Deformation, [f64; 5])> {
+        let d = self.current_deformation()?;
+        if self.params.law != Law::Predictive {
+            return Some((d, [0.0; 5]));
+        }
+        let (Some(m), Some(flange)) = (self.tracker.predict(now), self.robot_pose) else {
+            return Some((d, [0.0; 5]));
+        };
+        let r = flange * self.flange_to_r;
+        let predicted = Deformation::from_pose(&(r.inverse() * m.pose)).0;
+        // R keeps its pose relative to H when it turns with H and moves with H's point velocity
+        // at R's origin: v_H + ω_H × (p_R − p_H). Expressed in R; R's x rotation is not
+        // commanded (the state has none), as in the proportional law.
+        let lever = r.translation.vector - m.pose.translation.vector;
+        let v = r.rotation.inverse() * (m.linear + m.angular.cross(&lever));
+        let w = r.rotation.inverse() * m.angular;
+        let k = self.params.predictive.feedforward_gain;
+        Some((predicted, [v.x * k, v.y * k, v.z * k, w.y * k, w.z * k]))
+    }
+
+    /// The control law: filtered, dead-banded, proportional, plus the (dead-banded)
+    /// feedforward; returns the desired flange twist in base, the dead-band mask (bit set: the
+    /// axis commands rest) and the feedforward used.
+    fn control_law(&mut self, d: &Deformation, ff: [f64; 5], dt_s: f64) -> (Twist, u8, PerAxis) {
         let p = &self.params;
         let e = self.filter.update(d.minus(&p.reference).to_array(), dt_s);
         let (gains, bands) = (p.gains.to_array(), p.dead_band.to_array());
+        let ff_bands = p.predictive.feedforward_dead_band.to_array();
+        let soft = |x: f64, band: f64| {
+            let excess = libm::fabs(x) - band;
+            if excess <= 0.0 { 0.0 } else { libm::copysign(excess, x) }
+        };
         let mut mask = 0u8;
+        let ff: [f64; 5] = core::array::from_fn(|i| soft(ff[i], ff_bands[i]));
         let v: [f64; 5] = core::array::from_fn(|i| {
-            let excess = libm::fabs(e[i]) - bands[i];
-            if excess <= 0.0 {
+            let fb = gains[i] * soft(e[i], bands[i]);
+            if fb == 0.0 && ff[i] == 0.0 {
                 mask |= 1 << i;
-                0.0
-            } else {
-                gains[i] * libm::copysign(excess, e[i])
             }
+            fb + ff[i]
         });
+        let ff = PerAxis::from_array(ff);
         let Some(flange) = self.robot_pose else {
-            return (Twist::ZERO, mask);
+            return (Twist::ZERO, mask, PerAxis::default());
         };
         let r_in_base = flange.rotation * self.flange_to_r.rotation;
         let linear_r = r_in_base * Vector3::new(v[0], v[1], v[2]);
@@ -904,6 +948,7 @@ impl Controller {
                 angular: angular.into(),
             },
             mask,
+            ff,
         )
     }
 
@@ -938,10 +983,12 @@ impl Controller {
 
         let mut limits = ActiveLimits::default();
         let deformation = self.current_deformation();
-        let desired = match (self.state, deformation) {
-            (State::Following, Some(d)) => {
-                let (t, mask) = self.control_law(&d, dt_s);
+        let mut feedforward = PerAxis::default();
+        let desired = match (self.state, self.law_input(now)) {
+            (State::Following, Some((d, ff))) => {
+                let (t, mask, used) = self.control_law(&d, ff, dt_s);
                 limits.dead_band = mask;
+                feedforward = used;
                 t
             }
             _ => Twist::ZERO,
@@ -982,6 +1029,7 @@ impl Controller {
             limits,
             estimate_age: self.estimate_age(now),
             deformation,
+            feedforward,
         }
     }
 }

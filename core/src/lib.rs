@@ -30,6 +30,7 @@ pub mod filter;
 pub mod history;
 pub mod limits;
 pub mod params;
+pub mod predict;
 pub mod preprocess;
 pub mod time;
 
@@ -40,7 +41,8 @@ pub use controller::{
 pub use deform::{Axis, Deformation, PerAxis, PoseVec};
 pub use limits::Twist;
 pub use params::{
-    Envelope, FilterKind, FilterParams, LimitParams, MAX_ANGULAR_SPEED, MAX_LINEAR_SPEED, ParamError, Params, REDUCED_SPEED, WatchdogParams,
+    Envelope, FilterKind, FilterParams, Law, LimitParams, LinAng, MAX_ANGULAR_SPEED, MAX_LINEAR_SPEED, ParamError, Params,
+    PredictiveParams, REDUCED_SPEED, WatchdogParams,
 };
 pub use preprocess::{
     Crop, DynamicMask, MaskMode, MaskShape, PreprocessError, PreprocessParams, PreprocessStats, Preprocessor, StaticMask,

@@ -146,12 +146,77 @@ impl Default for WatchdogParams {
     }
 }
 
+/// Which control law turns the deformation into a twist.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Law {
+    /// The paper's law: the twist is proportional to the (dead-banded) deformation error, so
+    /// the ply lags a moving person by about `speed / gain`.
+    Proportional,
+    /// The person's grasp motion, tracked in the base frame from the estimates and the flange
+    /// pose history, is fed forward; the proportional term corrects what is left, on the
+    /// deformation predicted for now ([`PredictiveParams`]).
+    Predictive,
+}
+
+/// A linear and an angular value.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LinAng {
+    /// Linear: metres, m/s or m/s² as the key says.
+    pub linear: f64,
+    /// Angular: radians, rad/s or rad/s².
+    pub angular: f64,
+}
+
+/// Tuning of [`Law::Predictive`].
+///
+/// The tracker is a constant-velocity Kalman filter per coordinate of the person's grasp pose
+/// in the base frame (`core/src/predict.rs`). Its feedforward fades linearly from full at
+/// `fade_after_us` to zero at `watchdog.hold_after_us`, where the core holds anyway; a gap
+/// between two captures longer than `hold_after_us` restarts the track at rest.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PredictiveParams {
+    /// Standard deviation of the person's acceleration in the tracker's model (m/s², rad/s²):
+    /// larger follows a change of pace sooner and lets more of the estimate's noise through.
+    pub acceleration_sigma: LinAng,
+    /// Standard deviation of an estimate's error frame to frame (m, rad).
+    pub measurement_sigma: LinAng,
+    /// Soft dead band on the feedforward per axis of R (m/s, rad/s): a tracked speed below it
+    /// is noise of a person standing still; above it, the band is subtracted.
+    pub feedforward_dead_band: PerAxis,
+    /// Share of the tracked motion fed forward, 0 … 1.
+    pub feedforward_gain: f64,
+    /// Estimates up to this old (from capture) feed the motion forward in full, µs.
+    pub fade_after_us: Duration,
+}
+
+impl Default for PredictiveParams {
+    fn default() -> Self {
+        PredictiveParams {
+            acceleration_sigma: LinAng { linear: 0.1, angular: 0.5 },
+            measurement_sigma: LinAng {
+                linear: 0.001,
+                angular: 0.2f64.to_radians(),
+            },
+            feedforward_dead_band: PerAxis::split(0.01, 1.0f64.to_radians()),
+            feedforward_gain: 1.0,
+            fade_after_us: Duration::from_millis(120),
+        }
+    }
+}
+
 /// All parameters of the control core.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Params {
     /// Nominal tick period, µs (used to design the Butterworth filter).
     pub control_period_us: Duration,
+    /// The control law.
+    pub law: Law,
+    /// Tuning of the predictive law (read whichever law is in force).
+    pub predictive: PredictiveParams,
     /// The rest deformation `d_ref` (the paper's 90×60 cm ply: `(0, 0.60, 0, 0, 0)`).
     pub reference: Deformation,
     /// Proportional gain per parameter, 1/s.
@@ -178,6 +243,8 @@ impl Default for Params {
     fn default() -> Self {
         Params {
             control_period_us: Duration::from_micros(8_000),
+            law: Law::Proportional,
+            predictive: PredictiveParams::default(),
             reference: Deformation::new(0.0, 0.60, 0.0, 0.0, 0.0),
             gains: PerAxis::split(1.0, 1.0),
             dead_band: PerAxis::split(0.03, 3.0f64.to_radians()),
@@ -349,6 +416,28 @@ impl Params {
         if !self.flange_to_r.is_finite() {
             return err("flange_to_r", "must be finite");
         }
+        let pr = &self.predictive;
+        positive("predictive.acceleration_sigma.linear", pr.acceleration_sigma.linear)?;
+        positive("predictive.acceleration_sigma.angular", pr.acceleration_sigma.angular)?;
+        positive("predictive.measurement_sigma.linear", pr.measurement_sigma.linear)?;
+        positive("predictive.measurement_sigma.angular", pr.measurement_sigma.angular)?;
+        each(
+            per_axis_names!("predictive.feedforward_dead_band"),
+            &pr.feedforward_dead_band.to_array(),
+            non_negative,
+        )?;
+        if !(pr.feedforward_gain >= 0.0 && pr.feedforward_gain <= 1.0) {
+            return err("predictive.feedforward_gain", "must be a number from 0 to 1");
+        }
+        if pr.fade_after_us > w.hold_after_us {
+            return err("predictive.fade_after_us", "must not exceed watchdog.hold_after_us");
+        }
+        if self.law == Law::Predictive && !self.latency_compensation {
+            return err(
+                "law",
+                "predictive needs latency_compensation = true: the person's motion is tracked from the flange poses at capture",
+            );
+        }
         Ok(())
     }
 }
@@ -416,6 +505,30 @@ mod tests {
             "filter.cutoff_hz"
         );
         assert_eq!(bad(|p| p.control_period_us = Duration::ZERO), "control_period_us");
+        assert_eq!(
+            bad(|p| p.predictive.acceleration_sigma.linear = 0.0),
+            "predictive.acceleration_sigma.linear"
+        );
+        assert_eq!(
+            bad(|p| p.predictive.measurement_sigma.angular = f64::NAN),
+            "predictive.measurement_sigma.angular"
+        );
+        assert_eq!(
+            bad(|p| p.predictive.feedforward_dead_band.rz = -0.1),
+            "predictive.feedforward_dead_band.rz"
+        );
+        assert_eq!(bad(|p| p.predictive.feedforward_gain = 1.5), "predictive.feedforward_gain");
+        assert_eq!(
+            bad(|p| p.predictive.fade_after_us = Duration::from_secs(1)),
+            "predictive.fade_after_us"
+        );
+        assert_eq!(
+            bad(|p| {
+                p.law = Law::Predictive;
+                p.latency_compensation = false;
+            }),
+            "law"
+        );
     }
 
     #[test]

@@ -53,6 +53,8 @@ pub struct CellOptions {
     pub cell: Option<String>,
     /// Render depth frames (default: only when a model estimates).
     pub render: Option<bool>,
+    /// The control law instead of the file's `core.law`.
+    pub law: Option<plyfollow_core::Law>,
     /// Edits of the configuration after loading (tests).
     pub edit: Option<fn(&mut Config, &mut SimConfig)>,
 }
@@ -68,6 +70,7 @@ impl CellOptions {
             modbus: Some("auto".to_owned()),
             cell: None,
             render: None,
+            law: None,
             edit: None,
         }
     }
@@ -375,6 +378,7 @@ pub(crate) struct CellSpec<'a> {
     pub(crate) scenario: Option<&'a str>,
     pub(crate) cell: Option<&'a str>,
     pub(crate) render: bool,
+    pub(crate) law: Option<plyfollow_core::Law>,
     pub(crate) edit: Option<fn(&mut Config, &mut SimConfig)>,
 }
 
@@ -405,6 +409,9 @@ impl CellSpec<'_> {
             sim_cfg.scenario = s.to_owned();
         }
         adjust(&mut config, &mut sim_cfg);
+        if let Some(law) = self.law {
+            config.core.law = law;
+        }
         sim_cfg.camera.render = self.render;
         if let Some(edit) = self.edit {
             edit(&mut config, &mut sim_cfg);
@@ -460,6 +467,7 @@ impl SilCell {
             scenario: opts.scenario.as_deref(),
             cell: opts.cell.as_deref(),
             render,
+            law: opts.law,
             edit: opts.edit,
         };
         let Prepared {

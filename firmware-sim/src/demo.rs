@@ -4,7 +4,7 @@
 use std::fmt::Write as _;
 use std::path::Path;
 
-use plyfollow_core::{Axis, Deformation, Mode};
+use plyfollow_core::{Axis, Deformation, Law, Mode};
 use plyfollow_io::Stats;
 use serde::Serialize;
 use thiserror::Error;
@@ -29,6 +29,8 @@ pub struct Summary {
     pub scenario: String,
     /// What estimated (`model <dir>` or the truth stand-in).
     pub estimator: String,
+    /// The control law (`proportional` or `predictive`), as `control/status` reported it.
+    pub law: String,
     /// Seconds summarised (from the first `following` status to the end).
     pub duration_s: f64,
     /// The true deformation's distance from the reference, per parameter x, y, z, ry, rz.
@@ -99,9 +101,11 @@ pub fn summarise(r: &Record, from_s: f64, scenario: &str, estimator: &str, refer
                 .collect(),
         )
     });
+    let law = r.statuses.last().map(|s| law_name(s.1.law)).unwrap_or("unknown");
     let mut s = Summary {
         scenario: scenario.to_owned(),
         estimator: estimator.to_owned(),
+        law: law.to_owned(),
         duration_s: (end - from_s).max(0.0),
         deviation,
         ..Summary::default()
@@ -178,8 +182,8 @@ impl Summary {
         let mut o = String::new();
         let _ = writeln!(
             o,
-            "scenario {} · estimator: {} · {:.1} s summarised",
-            self.scenario, self.estimator, self.duration_s
+            "scenario {} · {} law · estimator: {} · {:.1} s summarised",
+            self.scenario, self.law, self.estimator, self.duration_s
         );
         let _ = writeln!(o, "true deformation's distance from rest:");
         let _ = writeln!(o, "  {:<4} {:>9} {:>9} {:>9}", "", "median", "p95", "max");
@@ -334,7 +338,12 @@ pub enum DemoError {
 /// progress bar, stops everything, prints the summary and writes `demo-<scenario>.png`,
 /// `summary-<scenario>.txt` and `summary-<scenario>.json` into `out`.
 pub async fn run_demo(opts: crate::cell::CellOptions, out: &Path, progress: bool) -> Result<Summary, DemoError> {
+    Ok(run_demo_one(opts, out, progress).await?.0)
+}
+
+async fn run_demo_one(opts: crate::cell::CellOptions, out: &Path, progress: bool) -> Result<(Summary, Record), DemoError> {
     use crate::cell::SilCell;
+    let law = opts.law;
     std::fs::create_dir_all(out).map_err(|source| DemoError::Write {
         path: out.to_owned(),
         source,
@@ -388,9 +397,28 @@ pub async fn run_demo(opts: crate::cell::CellOptions, out: &Path, progress: bool
     }
     bar.finish_and_clear();
     let (record, _report) = cell.shutdown().await?;
-    let summary = report(&record, &scenario, &estimator, reference, out)?;
+    let summary = report(&record, &scenario, &estimator, reference, out, &law_tag(law))?;
     enabled?;
-    Ok(summary)
+    Ok((summary, record))
+}
+
+/// The file-name tag of a run whose law was chosen on the command line (`-predictive`), or none.
+fn law_tag(law: Option<Law>) -> String {
+    law.map(|l| format!("-{}", law_name(l))).unwrap_or_default()
+}
+
+/// `plyfollow-sim demo --law both` in real time: the scenario once per law, one after the
+/// other, then the comparison table (`compare-<scenario>.md`) and one plot of both.
+pub async fn run_demo_both(opts: crate::cell::CellOptions, out: &Path, progress: bool) -> Result<[Summary; 2], DemoError> {
+    let mut runs = Vec::new();
+    for law in [Law::Proportional, Law::Predictive] {
+        let o = crate::cell::CellOptions {
+            law: Some(law),
+            ..opts.clone()
+        };
+        runs.push(run_demo_one(o, out, progress).await?);
+    }
+    compare(runs, out)
 }
 
 /// What estimated, in the summary's and the plot's words.
@@ -411,8 +439,17 @@ fn truth_words(t: &crate::truth_estimator::TruthOptions) -> String {
     )
 }
 
-/// The summary (printed and written) and the plot of a finished run.
-fn report(record: &Record, scenario: &str, estimator: &str, reference: Deformation, out: &Path) -> Result<Summary, DemoError> {
+/// The law's name as files and messages carry it.
+pub fn law_name(l: Law) -> &'static str {
+    match l {
+        Law::Proportional => "proportional",
+        Law::Predictive => "predictive",
+    }
+}
+
+/// The summary (printed and written) and the plot of a finished run; `tag` goes into the file
+/// names after the scenario (`-predictive` when two laws run side by side).
+fn report(record: &Record, scenario: &str, estimator: &str, reference: Deformation, out: &Path, tag: &str) -> Result<Summary, DemoError> {
     let from_s = record
         .statuses
         .iter()
@@ -422,15 +459,20 @@ fn report(record: &Record, scenario: &str, estimator: &str, reference: Deformati
     let summary = summarise(record, from_s, scenario, estimator, reference);
     let text = summary.to_text();
     print!("{text}");
-    let png = out.join(format!("demo-{scenario}.png"));
-    plot(record, &format!("plyfollow-sim demo · {scenario} · {estimator}"), reference, &png)?;
+    let png = out.join(format!("demo-{scenario}{tag}.png"));
+    plot(
+        record,
+        &format!("plyfollow-sim demo · {scenario} · {} law · {estimator}", summary.law),
+        reference,
+        &png,
+    )?;
     let write = |name: String, bytes: Vec<u8>| {
         let p = out.join(name);
         std::fs::write(&p, bytes).map_err(|source| DemoError::Write { path: p, source })
     };
-    write(format!("summary-{scenario}.txt"), text.into_bytes())?;
+    write(format!("summary-{scenario}{tag}.txt"), text.into_bytes())?;
     write(
-        format!("summary-{scenario}.json"),
+        format!("summary-{scenario}{tag}.json"),
         serde_json::to_vec_pretty(&summary).unwrap_or_default(),
     )?;
     println!("plot: {}", png.display());
@@ -443,6 +485,25 @@ fn report(record: &Record, scenario: &str, estimator: &str, reference: Deformati
 /// With `record`, every message of the run goes into that MCAP file too (as `plyfollow record`
 /// writes one; `plyfollow replay --offline` reads it).
 pub fn run_virtual_demo(opts: crate::virtual_cell::VirtualOptions, out: &Path, record: Option<&Path>) -> Result<Summary, DemoError> {
+    Ok(run_virtual_one(opts, out, record)?.0)
+}
+
+/// `plyfollow-sim demo --virtual-time --law both`: the scenario once per law on the same seed,
+/// then the comparison table (`compare-<scenario>.md`) and one plot of both.
+pub fn run_virtual_demo_both(opts: crate::virtual_cell::VirtualOptions, out: &Path) -> Result<[Summary; 2], DemoError> {
+    let mut runs = Vec::new();
+    for law in [Law::Proportional, Law::Predictive] {
+        let o = crate::virtual_cell::VirtualOptions {
+            law: Some(law),
+            ..opts.clone()
+        };
+        runs.push(run_virtual_one(o, out, None)?);
+    }
+    compare(runs, out)
+}
+
+fn run_virtual_one(opts: crate::virtual_cell::VirtualOptions, out: &Path, record: Option<&Path>) -> Result<(Summary, Record), DemoError> {
+    let law = opts.law;
     std::fs::create_dir_all(out).map_err(|source| DemoError::Write {
         path: out.to_owned(),
         source,
@@ -471,11 +532,119 @@ pub fn run_virtual_demo(opts: crate::virtual_cell::VirtualOptions, out: &Path, r
         );
     }
     let wall = started.elapsed().as_secs_f64();
-    let summary = report(cell.record(), &scenario, &estimator, reference, out)?;
+    let summary = report(cell.record(), &scenario, &estimator, reference, out, &law_tag(law))?;
     println!(
         "virtual time: {end_s:.1} s in {wall:.2} s of wall time ({:.1}× real time); replay: --virtual-time --seed {}",
         end_s / wall.max(1e-9),
         cell.seed()
     );
-    Ok(summary)
+    Ok((summary, cell.record().clone()))
+}
+
+/// The table of two runs of one scenario: per law, the true deformation's distance from rest
+/// per axis (median / p95 / max, mm and degrees), the faults and the largest command.
+pub fn comparison_table(runs: &[Summary]) -> String {
+    let mut o = String::new();
+    let _ = writeln!(
+        o,
+        "| scenario | law | x mm | y mm | z mm | ry ° | rz ° | faults | largest command |"
+    );
+    let _ = writeln!(o, "| --- | --- | --- | --- | --- | --- | --- | --- | --- |");
+    for s in runs {
+        let cells: Vec<String> = Axis::ALL
+            .iter()
+            .map(|a| {
+                let d = s.deviation[a.index()];
+                let k = if a.index() < 3 { 1e3 } else { 1f64.to_degrees() };
+                format!("{:.1} / {:.1} / {:.1}", d.median * k, d.p95 * k, d.max * k)
+            })
+            .collect();
+        let faults = if s.faults.is_empty() {
+            "none".to_owned()
+        } else {
+            s.faults.join("; ")
+        };
+        let _ = writeln!(
+            o,
+            "| {} | {} | {} | {faults} | {:.3} m/s, {:.3} rad/s |",
+            s.scenario,
+            s.law,
+            cells.join(" | "),
+            s.max_command[0],
+            s.max_command[1]
+        );
+    }
+    o
+}
+
+/// Prints and writes the comparison of the two laws' runs (`compare-<scenario>.md`, cells:
+/// median / p95 / max) and draws them on one plot (`demo-<scenario>-laws.png`).
+fn compare(runs: Vec<(Summary, Record)>, out: &Path) -> Result<[Summary; 2], DemoError> {
+    let [(a, ra), (b, rb)]: [(Summary, Record); 2] = runs
+        .try_into()
+        .map_err(|_| DemoError::Plot(PlotError::Draw("two runs expected".into())))?;
+    let table = comparison_table(&[a.clone(), b.clone()]);
+    println!("\nboth laws, true deformation's distance from rest (median / p95 / max):\n{table}");
+    let md = out.join(format!("compare-{}.md", a.scenario));
+    std::fs::write(&md, table.as_bytes()).map_err(|source| DemoError::Write { path: md.clone(), source })?;
+    let png = out.join(format!("demo-{}-laws.png", a.scenario));
+    plot_laws(
+        &[(&a.law, &ra), (&b.law, &rb)],
+        &format!("plyfollow-sim demo · {} · both laws · {}", a.scenario, a.estimator),
+        &png,
+    )?;
+    println!("plot: {}", png.display());
+    Ok([a, b])
+}
+
+/// Two runs of a scenario on one plot: each law's true deformation − reference per axis (the
+/// first law dashed, the second solid) and each law's commanded linear speed.
+pub fn plot_laws(runs: &[(&str, &Record)], title: &str, path: &Path) -> Result<(), PlotError> {
+    use plyfollow_io::plot::{Line, Panel, time_series};
+    let mut panels = [
+        Panel {
+            caption: "true deformation − reference: translation (dashed: first law, solid: second)".into(),
+            ylabel: "mm".into(),
+            lines: Vec::new(),
+        },
+        Panel {
+            caption: "true deformation − reference: rotation".into(),
+            ylabel: "degrees".into(),
+            lines: Vec::new(),
+        },
+        Panel {
+            caption: "commanded linear speed".into(),
+            ylabel: "mm/s".into(),
+            lines: Vec::new(),
+        },
+    ];
+    for (k, (law, r)) in runs.iter().enumerate() {
+        let dashed = k == 0 && runs.len() > 1;
+        let reference = r.statuses.first().map(|s| s.1.reference).unwrap_or_default();
+        for a in Axis::ALL {
+            let (panel, scale) = if a.index() < 3 { (0, 1e3) } else { (1, 1f64.to_degrees()) };
+            let i = a.index();
+            panels[panel].lines.push(Line {
+                name: format!("{a} {law}"),
+                points: r
+                    .truth
+                    .iter()
+                    .map(|(t, d)| (*t, (d.to_array()[i] - reference_at(r, *t, reference).to_array()[i]) * scale))
+                    .collect(),
+                colour: i,
+                dashed,
+            });
+        }
+        panels[2].lines.push(Line {
+            name: format!("|v| {law}"),
+            points: r
+                .commands
+                .iter()
+                .map(|(t, c)| (*t, (c.twist[0].powi(2) + c.twist[1].powi(2) + c.twist[2].powi(2)).sqrt() * 1e3))
+                .collect(),
+            colour: 5,
+            dashed,
+        });
+    }
+    time_series(path, title, &panels, 1200, 1000).map_err(|e| PlotError::Draw(e.into()))
 }

@@ -166,8 +166,19 @@ struct DemoArgs {
     /// cell is recorded by `plyfollow record` beside it).
     #[arg(long, value_name = "FILE.mcap", requires = "virtual_time")]
     record: Option<PathBuf>,
+    /// The control law instead of the file's core.law; `both` runs the scenario once with each
+    /// and draws them on one plot (demo-<scenario>-laws.png) with a table (compare-<scenario>.md).
+    #[arg(long, value_enum)]
+    law: Option<LawArg>,
     #[command(flatten)]
     zenoh: ZenohArgs,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum LawArg {
+    Proportional,
+    Predictive,
+    Both,
 }
 
 #[derive(clap::Args)]
@@ -412,8 +423,18 @@ fn run_demo(args: DemoArgs) -> Result<()> {
         virtual_time,
         seed,
         record,
+        law,
         zenoh,
     } = args;
+    let (law, both) = match law {
+        None => (None, false),
+        Some(LawArg::Proportional) => (Some(plyfollow_core::Law::Proportional), false),
+        Some(LawArg::Predictive) => (Some(plyfollow_core::Law::Predictive), false),
+        Some(LawArg::Both) => (None, true),
+    };
+    if both && record.is_some() {
+        bail!("--record records one run: use it with one --law, not both");
+    }
     for (flag, v) in [
         ("--truth-delay-ms", truth_delay_ms),
         ("--truth-noise-mm", truth_noise_mm),
@@ -436,19 +457,29 @@ fn run_demo(args: DemoArgs) -> Result<()> {
         let opts = VirtualOptions {
             scenario: Some(scenario),
             estimator,
+            law,
             ..VirtualOptions::new(config, seed)
         };
-        demo::run_virtual_demo(opts, &out, record.as_deref())?;
+        if both {
+            demo::run_virtual_demo_both(opts, &out)?;
+        } else {
+            demo::run_virtual_demo(opts, &out, record.as_deref())?;
+        }
         return Ok(());
     }
     let opts = CellOptions {
         scenario: Some(scenario),
         estimator,
         zenoh,
+        law,
         ..CellOptions::new(config)
     };
     let rt = plyfollow_io::util::runtime(2).context("starting the async runtime")?;
-    rt.block_on(demo::run_demo(opts, &out, !quiet))?;
+    if both {
+        rt.block_on(demo::run_demo_both(opts, &out, !quiet))?;
+    } else {
+        rt.block_on(demo::run_demo(opts, &out, !quiet))?;
+    }
     Ok(())
 }
 

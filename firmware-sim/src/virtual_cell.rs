@@ -187,6 +187,8 @@ pub struct VirtualOptions {
     pub net: NetOptions,
     /// The Modbus link.
     pub modbus: ModbusOptions,
+    /// The control law instead of the file's `core.law`.
+    pub law: Option<plyfollow_core::Law>,
     /// Edits of the configuration after loading (tests).
     pub edit: Option<fn(&mut Config, &mut SimConfig)>,
 }
@@ -203,6 +205,7 @@ impl VirtualOptions {
             timing: ModelTiming::default(),
             net: NetOptions::default(),
             modbus: ModbusOptions::default(),
+            law: None,
             edit: None,
         }
     }
@@ -435,6 +438,7 @@ impl VirtualCell {
             scenario: options.scenario.as_deref(),
             cell: None,
             render: matches!(options.estimator, EstimatorChoice::Model(_)),
+            law: options.law,
             edit: options.edit,
         };
         let Prepared {

@@ -6,11 +6,13 @@
 //! with them.
 #![allow(clippy::unwrap_used)]
 
-use plyfollow_core::Mode;
+use plyfollow_core::{Axis, Deformation, Law, Mode, PerAxis};
 use plyfollow_io::OperatorCommand;
-use plyfollow_sim::cell::{Record, shipped_config};
+use plyfollow_sim::cell::{EstimatorChoice, Record, shipped_config};
+use plyfollow_sim::demo::{Summary, summarise};
 use plyfollow_sim::virtual_cell::{NetOptions, VirtualCell, VirtualOptions};
 use plyfollow_tests::{DemoCheck, FOLLOW_DEMO_CHECKS, err_of, rest_error_words, within_rest};
+use plyfollow_world::person::{Scenario, Segment};
 
 /// The seed: `PLYFOLLOW_SEED` when set (to replay a failure), else `default`.
 fn seed(default: u64) -> u64 {
@@ -306,4 +308,117 @@ fn an_hour_of_people_and_faults_keeps_every_safety_invariant_in_virtual_time() {
     assert!(r.faults >= 30, "{} faults", r.faults);
     assert!(r.following_share > 0.8, "following {:.0} % of the time", 100.0 * r.following_share);
     assert!(r.unplanned.is_empty(), "stops nobody injected: {:?}", r.unplanned);
+}
+
+/// The mean of `values` `(t, d)` with `t` in `[from_s, to_s)`, as `[x, y, z, ry, rz]`.
+fn mean_between(values: impl Iterator<Item = (f64, Deformation)>, from_s: f64, to_s: f64) -> [f64; 5] {
+    let (mut sum, mut n) = ([0.0; 5], 0.0);
+    for (_, d) in values.filter(|(t, _)| *t >= from_s && *t < to_s) {
+        for (s, v) in sum.iter_mut().zip(d.to_array()) {
+            *s += v;
+        }
+        n += 1.0;
+    }
+    sum.map(|s| s / n)
+}
+
+/// The shipped CNN estimating, in virtual time, with `law`, through the whole of `scenario`;
+/// returns the summary, the record and the scenario's segments.
+fn run_with_cnn(scenario: &str, law: Law) -> (Summary, Record, Vec<Segment>, Deformation, PerAxis) {
+    let mut o = VirtualOptions::new(shipped_config(), 1);
+    o.scenario = Some(scenario.to_owned());
+    o.estimator = EstimatorChoice::Model(None);
+    o.law = Some(law);
+    let mut c = VirtualCell::new(o).unwrap_or_else(|e| panic!("building the virtual cell: {}", plyfollow_io::error_report(&e)));
+    let hint = c.replay_hint(scenario);
+    assert!(c.enable(5.0).unwrap(), "the core did not leave Disabled; replay: {hint}");
+    let end = c.scenario_s + 0.5;
+    c.run_until(end).unwrap();
+    let (reference, band) = (c.config.config.core.reference, c.config.config.core.dead_band);
+    let r = c.record().clone();
+    let from = r.statuses.iter().find(|s| s.1.mode == Mode::Following).map(|s| s.0).unwrap_or(0.0);
+    let s = summarise(&r, from, scenario, "shipped CNN", reference);
+    let segments = Scenario::load(&root().join("config/scenarios"), scenario).unwrap().segments;
+    (s, r, segments, reference, band)
+}
+
+fn root() -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// The closed-loop goals of the predictive law with the shipped CNN (README "Following
+/// closely"): `follow_demo` within p95 20 mm / max 35 mm on every translation and rz p95 2°, the
+/// wander within p95 30 mm, no fault; and after every stop the ply back at rest: the estimate the
+/// core acts on inside the dead band (+ 2 mm / 0.2° of filter lag) and the true ply inside it
+/// plus the model's own error on that pose (6 mm / 1°).
+#[test]
+fn the_predictive_law_keeps_the_ply_close_with_the_shipped_cnn_in_virtual_time() {
+    let cases = [("follow_demo", 0.020, 0.035, Some(2.0)), ("wander", 0.030, f64::INFINITY, None)];
+    let results: Vec<_> = std::thread::scope(|s| {
+        let handles: Vec<_> = cases
+            .iter()
+            .map(|&(name, p95, max, rz)| s.spawn(move || (name, p95, max, rz, run_with_cnn(name, Law::Predictive))))
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    let mut failures = Vec::new();
+    for (name, p95, max, rz_p95, (s, r, segments, reference, band)) in results {
+        eprint!("{}", s.to_text());
+        if !s.faults.is_empty() || s.time_holding_s > 0.5 {
+            failures.push(format!("{name}: faults {:?}, {:.1} s holding", s.faults, s.time_holding_s));
+        }
+        for a in &Axis::ALL[..3] {
+            let d = s.deviation[a.index()];
+            if d.p95 > p95 || d.max > max {
+                failures.push(format!("{name} {a}: p95 {:.1} mm, max {:.1} mm", d.p95 * 1e3, d.max * 1e3));
+            }
+        }
+        if let Some(limit) = rz_p95 {
+            let d = s.deviation[Axis::Rz.index()];
+            if d.p95.to_degrees() > limit {
+                failures.push(format!("{name} rz: p95 {:.2}°", d.p95.to_degrees()));
+            }
+        }
+        // Every hold that follows a motion: its last half second.
+        let mut at = 0.0;
+        let mut moved = false;
+        for seg in &segments {
+            let (duration, is_hold) = match seg {
+                Segment::Hold { duration_s } => (*duration_s, true),
+                Segment::Move { duration_s, .. } | Segment::RandomWalk { duration_s, .. } => (*duration_s, false),
+            };
+            if is_hold && moved {
+                let (from, to) = (at + duration - 0.5, at + duration);
+                let est = mean_between(r.estimates.iter().map(|e| (e.0, e.2.value)), from, to);
+                let truth = mean_between(r.truth.iter().copied(), from, to);
+                let (e_est, e_true) = (
+                    err_of(Deformation::from_array(est), reference),
+                    err_of(Deformation::from_array(truth), reference),
+                );
+                eprintln!(
+                    "{name}, end of the hold at {to:.1} s: estimate {} · true {}",
+                    rest_error_words(e_est),
+                    rest_error_words(e_true)
+                );
+                for (i, b) in band.to_array().iter().enumerate() {
+                    let (slack, model) = if i < 3 {
+                        (0.002, 0.006)
+                    } else {
+                        (0.2f64.to_radians(), 1f64.to_radians())
+                    };
+                    if e_est[i].abs() > b + slack || e_true[i].abs() > b + model {
+                        failures.push(format!(
+                            "{name} {}: at {to:.1} s the ply rests at {:+.4} (estimate {:+.4}), band {b}",
+                            Axis::ALL[i],
+                            e_true[i],
+                            e_est[i]
+                        ));
+                    }
+                }
+            }
+            moved = !is_hold;
+            at += duration;
+        }
+    }
+    assert!(failures.is_empty(), "{failures:#?}");
 }

@@ -180,3 +180,15 @@ pub fn ramp(h0: Isometry3<f64>, delta: Deformation, ramp_s: f64) -> impl Fn(f64)
         h0 * d.to_pose()
     }
 }
+
+/// The person's grasp frame moved by `delta` (a pose in H's own frame) along a minimum-jerk
+/// profile from `start_s` to `start_s + duration_s`: zero speed and acceleration at both ends,
+/// peak speed 1.875 · distance / duration, as the simulator's scripted person moves.
+pub fn min_jerk(h0: Isometry3<f64>, delta: Deformation, start_s: f64, duration_s: f64) -> impl Fn(f64) -> Isometry3<f64> {
+    move |t| {
+        let s = ((t - start_s) / duration_s).clamp(0.0, 1.0);
+        let k = s * s * s * (10.0 - 15.0 * s + 6.0 * s * s);
+        let d = Deformation::from_array(delta.to_array().map(|v| v * k));
+        h0 * d.to_pose()
+    }
+}

@@ -7,8 +7,8 @@
 #![allow(clippy::unwrap_used)]
 
 use plyfollow_core::{
-    Controller, Deformation, Duration, Estimate, Event, FaultCause, FilterKind, HoldReason, Instant, Mode, Operator, Params, PerAxis,
-    PoseVec, RobotState, StatusCode, TickOutput, Twist,
+    Controller, Deformation, Duration, Estimate, Event, FaultCause, FilterKind, HoldReason, Instant, Law, LinAng, Mode, Operator, Params,
+    PerAxis, PoseVec, PredictiveParams, RobotState, StatusCode, TickOutput, Twist,
 };
 use proptest::prelude::*;
 use proptest::strategy::ValueTree;
@@ -129,8 +129,27 @@ fn input() -> impl Strategy<Value = Input> {
     ]
 }
 
-/// Valid parameters with arbitrary limits, gains, filters, watchdogs and offsets.
-fn params() -> impl Strategy<Value = Params> {
+/// The predictive law's tuning, anywhere valid (`fade_after_us` clamped to the hold age later).
+fn predictive() -> impl Strategy<Value = PredictiveParams> {
+    (
+        (0.01..20.0f64, 0.01..40.0f64),
+        (1e-4..0.05f64, 1e-4..0.1f64),
+        (0.0..0.05f64, 0.0..0.1f64),
+        prop_oneof![Just(1.0), 0.0..1.0f64],
+        0..400_000u64,
+    )
+        .prop_map(|((al, aa), (ml, ma), (bl, ba), gain, fade)| PredictiveParams {
+            acceleration_sigma: LinAng { linear: al, angular: aa },
+            measurement_sigma: LinAng { linear: ml, angular: ma },
+            feedforward_dead_band: PerAxis::split(bl, ba),
+            feedforward_gain: gain,
+            fade_after_us: Duration::from_micros(fade),
+        })
+}
+
+/// Valid parameters for `law` with arbitrary limits, gains, filters, watchdogs, offsets and
+/// predictive tuning.
+fn params(law: Law) -> impl Strategy<Value = Params> {
     let limits = (
         0.02..1.0f64,
         proptest::array::uniform3(0.02..1.0f64),
@@ -151,36 +170,46 @@ fn params() -> impl Strategy<Value = Params> {
         offset,
         0.0..5.0f64,
         0.0..0.05f64,
+        predictive(),
     )
-        .prop_map(|(l, kind, cutoff_hz, (hold, extra, robot), compensate, (t, rv), gain, band)| {
-            let mut p = Params::default();
-            (p.limits.linear_speed, p.limits.linear_speed_per_axis, p.limits.angular_speed) = (l.0, l.1, l.2);
-            (
-                p.limits.angular_speed_per_axis,
-                p.limits.linear_acceleration,
-                p.limits.angular_acceleration,
-            ) = (l.3, l.4, l.5);
-            // Limits above 0.25 m/s are drawn too: the properties hold at any admissible limit.
-            p.limits.acknowledge_above_reduced_speed = true;
-            p.filter.kind = kind;
-            p.filter.cutoff_hz = cutoff_hz;
-            p.watchdog.hold_after_us = Duration::from_micros(hold);
-            p.watchdog.fault_after_us = Duration::from_micros(hold + extra);
-            p.watchdog.robot_state_timeout_us = Duration::from_micros(robot);
-            p.latency_compensation = compensate;
-            p.flange_to_r = PoseVec {
-                translation: t,
-                rotation_vector: rv,
-            };
-            p.gains = PerAxis::split(gain, gain);
-            p.dead_band = PerAxis::split(band, band * 2.0);
-            p.validate().unwrap();
-            p
-        })
+        .prop_map(
+            move |(l, kind, cutoff_hz, (hold, extra, robot), compensate, (t, rv), gain, band, pr)| {
+                let mut p = Params {
+                    law,
+                    predictive: pr,
+                    ..Params::default()
+                };
+                p.predictive.fade_after_us.micros = pr.fade_after_us.micros.min(hold);
+                (p.limits.linear_speed, p.limits.linear_speed_per_axis, p.limits.angular_speed) = (l.0, l.1, l.2);
+                (
+                    p.limits.angular_speed_per_axis,
+                    p.limits.linear_acceleration,
+                    p.limits.angular_acceleration,
+                ) = (l.3, l.4, l.5);
+                // Limits above 0.25 m/s are drawn too: the properties hold at any admissible limit.
+                p.limits.acknowledge_above_reduced_speed = true;
+                p.filter.kind = kind;
+                p.filter.cutoff_hz = cutoff_hz;
+                p.watchdog.hold_after_us = Duration::from_micros(hold);
+                p.watchdog.fault_after_us = Duration::from_micros(hold + extra);
+                p.watchdog.robot_state_timeout_us = Duration::from_micros(robot);
+                // The predictive law tracks the person from the flange poses at capture: it needs
+                // the compensation's history.
+                p.latency_compensation = compensate || law == Law::Predictive;
+                p.flange_to_r = PoseVec {
+                    translation: t,
+                    rotation_vector: rv,
+                };
+                p.gains = PerAxis::split(gain, gain);
+                p.dead_band = PerAxis::split(band, band * 2.0);
+                p.validate().unwrap();
+                p
+            },
+        )
 }
 
-fn scenario() -> impl Strategy<Value = (Params, Vec<Input>)> {
-    (params(), proptest::collection::vec(input(), 1..800))
+fn scenario(law: Law) -> impl Strategy<Value = (Params, Vec<Input>)> {
+    (params(law), proptest::collection::vec(input(), 1..800))
 }
 
 /// What one run did, to show the properties were not checked vacuously.
@@ -194,6 +223,8 @@ struct Coverage {
     immediate_stops: usize,
     /// Ticks decelerating because the estimates went stale.
     stale_stops: usize,
+    /// Ticks with a non-zero feedforward (predictive law).
+    feedforward_ticks: usize,
 }
 
 fn offset(now: Instant, age_us: i64) -> Instant {
@@ -408,6 +439,15 @@ fn check(p: &Params, inputs: &[Input]) -> Result<(Vec<TickOutput>, Vec<Event>, C
         }
 
         cov.moving_ticks += usize::from(!cmd.is_zero());
+        cov.feedforward_ticks += usize::from(out.feedforward.to_array().iter().any(|v| *v != 0.0));
+        if p.law == Law::Proportional || out.mode != Mode::Following {
+            prop_assert!(
+                out.feedforward == PerAxis::default(),
+                "feedforward {:?} in {:?}",
+                out.feedforward,
+                out.mode
+            );
+        }
         cov.speed_limited += usize::from(out.limits.speed);
         cov.accel_limited += usize::from(out.limits.acceleration);
         prev_cmd = cmd;
@@ -420,10 +460,12 @@ fn check(p: &Params, inputs: &[Input]) -> Result<(Vec<TickOutput>, Vec<Event>, C
 /// A well-behaved cell that follows a person far from the reference (so the robot moves at its
 /// limits), until the estimates stop at a random instant; then only robot states and ticks,
 /// for longer than the bound.
-fn moving_then_silent() -> impl Strategy<Value = (Params, Vec<Input>)> {
+/// The person also sways (±15 mm, ±0.03 rad at about 2 Hz), so the predictive law tracks a
+/// moving grasp and feeds it forward.
+fn moving_then_silent(law: Law) -> impl Strategy<Value = (Params, Vec<Input>)> {
     let direction = proptest::array::uniform5(-1.0..1.0f64);
     let gaps = proptest::collection::vec((2_000..=MAX_TICK_GAP_US, 0..150_000i64), 64);
-    (params(), direction, 20..400usize, gaps).prop_map(|(mut p, dir, follow_ticks, gaps)| {
+    (params(law), direction, 20..400usize, gaps).prop_map(|(mut p, dir, follow_ticks, gaps)| {
         // Well past any dead band, inside the envelope: the robot moves as fast as allowed.
         let dir = dir.map(|d| d.signum() * (0.6 + 0.4 * d.abs()));
         let value = [0.1 * dir[0], 0.6 + 0.1 * dir[1], 0.1 * dir[2], 0.3 * dir[3], 0.3 * dir[4]];
@@ -452,9 +494,11 @@ fn moving_then_silent() -> impl Strategy<Value = (Params, Vec<Input>)> {
             v.push(Input::Tick { gap_us });
             v.push(robot.clone());
             if i < follow_ticks {
+                let sway = (i as f64 * 0.15).sin();
+                let k = [0.015, 0.015, 0.015, 0.03, 0.03];
                 v.push(Input::Estimate {
                     age_us: est_age % max_age,
-                    value,
+                    value: core::array::from_fn(|j| value[j] + k[j] * sway),
                     spread: [0.0; 5],
                 });
             } else if silent_for > silent_us {
@@ -467,54 +511,72 @@ fn moving_then_silent() -> impl Strategy<Value = (Params, Vec<Input>)> {
     })
 }
 
-proptest! {
-    #![proptest_config(Config {
-        cases: 768,
-        failure_persistence: Some(Box::new(FileFailurePersistence::Direct("tests/properties.proptest-regressions"))),
-        ..Config::default()
-    })]
+/// The properties, for one law.
+macro_rules! properties {
+    ($law:ident, $silent:ident, $safe:ident, $same:ident) => {
+        proptest! {
+            #![proptest_config(Config {
+                cases: 768,
+                failure_persistence: Some(Box::new(FileFailurePersistence::Direct("tests/properties.proptest-regressions"))),
+                ..Config::default()
+            })]
 
-    #[test]
-    fn a_silent_camera_brings_the_robot_to_rest_in_bounded_time((p, inputs) in moving_then_silent()) {
-        let (outs, events, cov) = check(&p, &inputs)?;
-        // The scenario is not vacuous: the robot did move, and was stopped by the watchdog.
-        prop_assert!(cov.moving_ticks > 0 && cov.stale_stops > 0, "{cov:?} {:?}", &events[..events.len().min(6)]);
-        prop_assert!(outs.last().unwrap().command.is_zero());
-    }
+            #[test]
+            fn $silent((p, inputs) in moving_then_silent(Law::$law)) {
+                let (outs, events, cov) = check(&p, &inputs)?;
+                // The scenario is not vacuous: the robot did move, and was stopped by the watchdog.
+                prop_assert!(cov.moving_ticks > 0 && cov.stale_stops > 0, "{cov:?} {:?}", &events[..events.len().min(6)]);
+                prop_assert!(outs.last().unwrap().command.is_zero());
+            }
 
-    #[test]
-    fn every_tick_is_safe((p, inputs) in scenario()) {
-        check(&p, &inputs)?;
-    }
+            #[test]
+            fn $safe((p, inputs) in scenario(Law::$law)) {
+                check(&p, &inputs)?;
+            }
 
-    #[test]
-    fn same_inputs_give_bit_identical_outputs((p, inputs) in scenario()) {
-        let (a, ea, _) = check(&p, &inputs)?;
-        let (b, eb, _) = check(&p, &inputs)?;
-        prop_assert_eq!(a.len(), b.len());
-        for (x, y) in a.iter().zip(&b) {
-            let bits = |t: &TickOutput| t.command.to_array().map(f64::to_bits);
-            prop_assert_eq!(bits(x), bits(y));
-            prop_assert_eq!((x.mode, x.status, x.limits, x.estimate_age), (y.mode, y.status, y.limits, y.estimate_age));
-            let dbits = |t: &TickOutput| t.deformation.map(|d| d.to_array().map(f64::to_bits));
-            prop_assert_eq!(dbits(x), dbits(y));
+            #[test]
+            fn $same((p, inputs) in scenario(Law::$law)) {
+                let (a, ea, _) = check(&p, &inputs)?;
+                let (b, eb, _) = check(&p, &inputs)?;
+                prop_assert_eq!(a.len(), b.len());
+                for (x, y) in a.iter().zip(&b) {
+                    let bits = |t: &TickOutput| t.command.to_array().map(f64::to_bits);
+                    prop_assert_eq!(bits(x), bits(y));
+                    prop_assert_eq!((x.mode, x.status, x.limits, x.estimate_age), (y.mode, y.status, y.limits, y.estimate_age));
+                    let dbits = |t: &TickOutput| t.deformation.map(|d| d.to_array().map(f64::to_bits));
+                    prop_assert_eq!(dbits(x), dbits(y));
+                    prop_assert_eq!(x.feedforward.to_array().map(f64::to_bits), y.feedforward.to_array().map(f64::to_bits));
+                }
+                prop_assert_eq!(format!("{ea:?}"), format!("{eb:?}"));
+            }
         }
-        prop_assert_eq!(format!("{ea:?}"), format!("{eb:?}"));
-    }
+    };
 }
+
+properties!(
+    Proportional,
+    a_silent_camera_brings_the_robot_to_rest_in_bounded_time,
+    every_tick_is_safe,
+    same_inputs_give_bit_identical_outputs
+);
+properties!(
+    Predictive,
+    a_silent_camera_brings_the_robot_to_rest_in_bounded_time_predictive,
+    every_tick_is_safe_predictive,
+    same_inputs_give_bit_identical_outputs_predictive
+);
 
 /// The generated scenarios really exercise what the properties are about: motion, both
 /// limits, faults, immediate stops and stops after the estimates end.
-#[test]
-fn the_generator_exercises_the_interesting_cases() {
+fn exercised(law: Law, strategy: impl Strategy<Value = (Params, Vec<Input>)>) -> Coverage {
     let mut runner = TestRunner::new_with_rng(
         Config::default(),
         TestRng::deterministic_rng(proptest::test_runner::RngAlgorithm::ChaCha),
     );
-    let strategy = scenario();
     let mut total = Coverage::default();
     for _ in 0..300 {
         let (p, inputs) = strategy.new_tree(&mut runner).unwrap().current();
+        assert_eq!(p.law, law);
         let (_, _, c) = check(&p, &inputs).unwrap();
         total.ticks += c.ticks;
         total.moving_ticks += c.moving_ticks;
@@ -523,8 +585,33 @@ fn the_generator_exercises_the_interesting_cases() {
         total.faults += c.faults;
         total.immediate_stops += c.immediate_stops;
         total.stale_stops += c.stale_stops;
+        total.feedforward_ticks += c.feedforward_ticks;
     }
-    eprintln!("{total:?}");
+    total
+}
+
+#[test]
+fn the_generator_exercises_the_interesting_cases() {
+    for law in [Law::Proportional, Law::Predictive] {
+        let total = exercised(law, scenario(law));
+        eprintln!("{law:?}: {total:?}");
+        check_coverage(&total);
+        if law == Law::Predictive {
+            assert!(
+                total.feedforward_ticks * 20 > total.moving_ticks,
+                "feedforward rarely active: {total:?}"
+            );
+        }
+    }
+    let silent = exercised(Law::Predictive, moving_then_silent(Law::Predictive));
+    eprintln!("predictive, moving then silent: {silent:?}");
+    assert!(
+        silent.feedforward_ticks * 4 > silent.moving_ticks,
+        "the sway is not fed forward: {silent:?}"
+    );
+}
+
+fn check_coverage(total: &Coverage) {
     assert!(total.moving_ticks * 20 > total.ticks, "too few moving ticks: {total:?}");
     assert!(total.speed_limited > 100 && total.accel_limited > 100, "{total:?}");
     assert!(

@@ -272,6 +272,7 @@ impl ControlLoop {
             seq: self.seq,
             output: out,
             reference: self.core.reference(),
+            law: self.core.params().law,
             fault: self.core.fault(),
         });
         cmd

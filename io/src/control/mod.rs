@@ -167,6 +167,8 @@ pub struct TickRecord {
     pub output: TickOutput,
     /// The reference in force.
     pub reference: Deformation,
+    /// The control law in force.
+    pub law: plyfollow_core::Law,
     /// The latched fault.
     pub fault: Option<FaultCause>,
 }

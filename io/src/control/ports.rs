@@ -198,6 +198,8 @@ impl LoopPorts {
             fault: w.last.fault.map(|f| f.to_string()),
             reference: w.last.reference,
             deformation: out.deformation,
+            law: w.last.law,
+            feedforward: out.feedforward,
             estimate_age_ms: out
                 .estimate_age
                 .filter(|a| *a != plyfollow_core::Duration::MAX)

@@ -1,7 +1,7 @@
 //! `control/command`, `control/status` and `control/operator`: the control node's JSON messages
 //! (docs/design.md §4).
 
-use plyfollow_core::{Deformation, Mode, Operator};
+use plyfollow_core::{Deformation, Mode, Operator, PerAxis};
 use serde::{Deserialize, Serialize};
 
 /// What the bridge writes to register 129.
@@ -153,6 +153,11 @@ pub struct ControlStatus {
     pub reference: Deformation,
     /// The (filtered, latency-compensated) deformation the core acted on in the last tick.
     pub deformation: Option<Deformation>,
+    /// The control law in force: `proportional` or `predictive` in the JSON.
+    pub law: plyfollow_core::Law,
+    /// The predictive law's feedforward on the last tick, per axis of R (m/s, rad/s; zero for
+    /// the proportional law).
+    pub feedforward: PerAxis,
     /// Age of the estimate acted on, ms (capture to tick).
     pub estimate_age_ms: Option<f64>,
     /// The last command, base frame `[vx, vy, vz, wx, wy, wz]`.

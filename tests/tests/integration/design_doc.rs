@@ -427,6 +427,8 @@ fn messages() -> Vec<(&'static str, serde_json::Value)> {
         fault: Some(String::new()),
         reference: d,
         deformation: Some(d),
+        law: plyfollow_core::Law::Proportional,
+        feedforward: PerAxis::default(),
         estimate_age_ms: Some(0.0),
         command: [0.0; 6],
         period: LoopStats::default(),

@@ -239,6 +239,8 @@ fn cell_messages() -> (Vec<u8>, Vec<u8>, Vec<u8>, Vec<u8>) {
         fault: None,
         reference: Deformation::new(0.0, 0.6, 0.0, 0.0, 0.0),
         deformation: Some(d),
+        law: plyfollow_core::Law::Proportional,
+        feedforward: PerAxis::default(),
         estimate_age_ms: Some(50.0),
         command: [0.0, 0.05, 0.0, 0.0, 0.0, 0.0],
         period: LoopStats::default(),

@@ -54,7 +54,11 @@ pub fn run(cmd: ConfigCmd) -> anyhow::Result<ExitCode> {
             );
             let r = c.core.reference;
             println!(
-                "  core        reference x {:+.3} y {:.3} z {:+.3} m, ry {:+.1}° rz {:+.1}° · limits {} m/s, {} m/s²",
+                "  core        {} law · reference x {:+.3} y {:.3} z {:+.3} m, ry {:+.1}° rz {:+.1}° · limits {} m/s, {} m/s²",
+                match c.core.law {
+                    plyfollow_core::Law::Proportional => "proportional",
+                    plyfollow_core::Law::Predictive => "predictive",
+                },
                 r.x,
                 r.y,
                 r.z,

@@ -1,0 +1,328 @@
+//! The predictive law's tracker: where the person's grasp frame H is in the UR base frame, and
+//! how fast it moves.
+//!
+//! Every accepted estimate gives H's pose in base at its capture instant,
+//! `T_BH = T_BF(captured) · T_FR · T_RH` (the latency compensation's anchor): the robot's own
+//! motion is taken out, so what is left is the person's. A constant-velocity Kalman filter per
+//! coordinate tracks it: three translations, and three components of a small rotation vector
+//! about a reference orientation that is moved to the estimate before every update (an
+//! error-state filter on SO(3): the rotation vector never grows beyond one update's change, so
+//! it stays far from the ±π ambiguity, and its rate is H's angular velocity in base). State and
+//! covariance are six 2-vectors and six symmetric 2×2 matrices: fixed size, no allocation.
+//!
+//! The model: the person's acceleration is white noise of standard deviation
+//! `acceleration_sigma` per update interval (the discrete white-noise acceleration model), the
+//! estimate's error white noise of standard deviation `measurement_sigma`. Larger acceleration
+//! or smaller measurement noise: a faster, noisier velocity.
+
+use crate::params::PredictiveParams;
+use crate::time::{Duration, Instant};
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+
+/// One coordinate's state `[position, velocity]` and covariance `[p00, p01, p11]`.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+struct Axis1 {
+    x: [f64; 2],
+    p: [f64; 3],
+}
+
+impl Axis1 {
+    fn start(pos: f64, r: f64, v_sigma: f64) -> Self {
+        Axis1 {
+            x: [pos, 0.0],
+            p: [r, 0.0, v_sigma * v_sigma],
+        }
+    }
+
+    /// Time update over `dt` seconds with acceleration standard deviation `sa`.
+    fn predict(&mut self, dt: f64, sa: f64) {
+        let [p00, p01, p11] = self.p;
+        let q = sa * sa;
+        let (dt2, dt3, dt4) = (dt * dt, dt * dt * dt, dt * dt * dt * dt);
+        self.x[0] += dt * self.x[1];
+        self.p = [
+            p00 + 2.0 * dt * p01 + dt2 * p11 + q * dt4 / 4.0,
+            p01 + dt * p11 + q * dt3 / 2.0,
+            p11 + q * dt2,
+        ];
+    }
+
+    /// Measurement update with measurement `z` of variance `r`; returns the innovation.
+    fn correct(&mut self, z: f64, r: f64) -> f64 {
+        let [p00, p01, p11] = self.p;
+        let s = p00 + r;
+        let (k0, k1) = (p00 / s, p01 / s);
+        let innovation = z - self.x[0];
+        self.x[0] += k0 * innovation;
+        self.x[1] += k1 * innovation;
+        // Joseph-free form is fine here: the gains are exact for this 2-state filter and the
+        // result is symmetric by construction.
+        self.p = [(1.0 - k0) * p00, (1.0 - k0) * p01, p11 - k1 * p01];
+        innovation
+    }
+}
+
+/// The tracked motion of H, predicted to an instant.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GraspMotion {
+    /// H's predicted pose in base.
+    pub pose: Isometry3<f64>,
+    /// H's linear velocity in base, m/s (already faded for the estimate's age).
+    pub linear: Vector3<f64>,
+    /// H's angular velocity in base, rad/s (already faded for the estimate's age).
+    pub angular: Vector3<f64>,
+    /// The fade factor applied, 1 (fresh) … 0 (stale).
+    pub fade: f64,
+}
+
+/// Tracker of H's pose and velocity in base. See the module docs.
+#[derive(Clone, Copy, Debug)]
+pub struct GraspTracker {
+    params: PredictiveParams,
+    /// Restart (velocity zero) when two estimates' captures are further apart than this.
+    max_gap: Duration,
+    /// Full feedforward up to this age; faded linearly to zero at `max_gap`.
+    fade_after: Duration,
+    axes: [Axis1; 6],
+    /// Orientation the three rotation coordinates are relative to (left perturbation).
+    rotation_ref: UnitQuaternion<f64>,
+    /// Capture instant of the last update; `None` before the first or after a reset.
+    at: Option<Instant>,
+}
+
+/// Standard deviation of the velocity a restarted tracker assumes, m/s and rad/s: a person may
+/// already be walking when tracking starts; the filter's own dynamics take it from there.
+const START_SPEED_SIGMA: [f64; 2] = [0.3, 0.5];
+
+impl GraspTracker {
+    /// A tracker with the law's parameters; `max_gap` is the age at which an estimate counts as
+    /// stale (`watchdog.hold_after_us`).
+    pub fn new(params: PredictiveParams, max_gap: Duration) -> Self {
+        GraspTracker {
+            params,
+            max_gap,
+            fade_after: if params.fade_after_us < max_gap {
+                params.fade_after_us
+            } else {
+                max_gap
+            },
+            axes: [Axis1::default(); 6],
+            rotation_ref: UnitQuaternion::identity(),
+            at: None,
+        }
+    }
+
+    /// Forgets the motion: the next estimate starts the track again at rest.
+    pub fn reset(&mut self) {
+        self.at = None;
+    }
+
+    /// Whether a track is running.
+    pub fn is_tracking(&self) -> bool {
+        self.at.is_some()
+    }
+
+    fn sigma(&self, i: usize) -> (f64, f64) {
+        let p = &self.params;
+        if i < 3 {
+            (p.acceleration_sigma.linear, p.measurement_sigma.linear)
+        } else {
+            (p.acceleration_sigma.angular, p.measurement_sigma.angular)
+        }
+    }
+
+    /// Takes H's pose in base at `captured`. Captures must increase (the controller drops
+    /// out-of-order estimates before they get here); a gap longer than the stale age restarts
+    /// the track at rest, since what the person did in between is unknown.
+    pub fn update(&mut self, captured: Instant, h: &Isometry3<f64>) {
+        let gap = self.at.and_then(|t| captured.checked_duration_since(t));
+        let Some(gap) = gap.filter(|g| *g <= self.max_gap && g.micros > 0) else {
+            let t = h.translation.vector;
+            self.rotation_ref = h.rotation;
+            self.axes = core::array::from_fn(|i| {
+                let (_, r) = self.sigma(i);
+                let pos = if i < 3 { t[i] } else { 0.0 };
+                Axis1::start(pos, r * r, START_SPEED_SIGMA[i / 3])
+            });
+            self.at = Some(captured);
+            return;
+        };
+        let dt = gap.as_secs_f64();
+        for i in 0..6 {
+            let (sa, _) = self.sigma(i);
+            self.axes[i].predict(dt, sa);
+        }
+        // Move the rotation reference to the predicted orientation, so the measured rotation
+        // vector is the small difference between prediction and estimate.
+        let phi = Vector3::new(self.axes[3].x[0], self.axes[4].x[0], self.axes[5].x[0]);
+        self.rotation_ref = UnitQuaternion::from_scaled_axis(phi) * self.rotation_ref;
+        let z_rot = (h.rotation * self.rotation_ref.inverse()).scaled_axis();
+        let t = h.translation.vector;
+        for i in 0..6 {
+            let (_, r) = self.sigma(i);
+            if i >= 3 {
+                self.axes[i].x[0] = 0.0;
+            }
+            let z = if i < 3 { t[i] } else { z_rot[i - 3] };
+            self.axes[i].correct(z, r * r);
+        }
+        self.at = Some(captured);
+    }
+
+    /// The fade factor for an estimate `age` old: 1 up to `fade_after_us`, falling linearly to 0
+    /// at the stale age.
+    fn fade(&self, age: Duration) -> f64 {
+        if age <= self.fade_after {
+            return 1.0;
+        }
+        let span = self.max_gap.micros.saturating_sub(self.fade_after.micros);
+        if span == 0 || age >= self.max_gap {
+            return 0.0;
+        }
+        1.0 - (age.micros - self.fade_after.micros) as f64 / span as f64
+    }
+
+    /// `∫₀^age fade(τ) dτ`, seconds: how far the faded velocity carries the prediction.
+    fn faded_span_s(&self, age: Duration) -> f64 {
+        let a = self.fade_after.as_secs_f64();
+        let h = self.max_gap.as_secs_f64();
+        let t = age.as_secs_f64();
+        if t <= a {
+            t
+        } else if t >= h {
+            a + (h - a) / 2.0
+        } else {
+            let u = t - a;
+            a + u - u * u / (2.0 * (h - a))
+        }
+    }
+
+    /// H's motion predicted to `now`: the pose extrapolated with the tracked velocity, the
+    /// velocity faded for the age of the newest estimate. `None` before the first estimate, or
+    /// for a `now` before it.
+    pub fn predict(&self, now: Instant) -> Option<GraspMotion> {
+        let at = self.at?;
+        let age = now.checked_duration_since(at)?;
+        let fade = self.fade(age);
+        let span = self.faded_span_s(age);
+        let pos = |i: usize| self.axes[i].x[0] + self.axes[i].x[1] * span;
+        let vel = |i: usize| self.axes[i].x[1];
+        let rotation = UnitQuaternion::from_scaled_axis(Vector3::new(pos(3), pos(4), pos(5))) * self.rotation_ref;
+        Some(GraspMotion {
+            pose: Isometry3::from_parts(Translation3::new(pos(0), pos(1), pos(2)), rotation),
+            linear: Vector3::new(vel(0), vel(1), vel(2)) * fade,
+            angular: Vector3::new(vel(3), vel(4), vel(5)) * fade,
+            fade,
+        })
+    }
+
+    /// The tracked velocity `[vx, vy, vz, wx, wy, wz]` in base at the last update (unfaded).
+    pub fn velocity(&self) -> Option<[f64; 6]> {
+        self.at?;
+        Some(core::array::from_fn(|i| self.axes[i].x[1]))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::params::{LinAng, PredictiveParams};
+
+    fn tracker() -> GraspTracker {
+        let p = PredictiveParams {
+            fade_after_us: Duration::from_millis(100),
+            ..PredictiveParams::default()
+        };
+        GraspTracker::new(p, Duration::from_millis(250))
+    }
+
+    fn pose(x: f64, yaw: f64) -> Isometry3<f64> {
+        Isometry3::from_parts(
+            Translation3::new(x, 0.2, 0.5),
+            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw) * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), 3.0),
+        )
+    }
+
+    #[test]
+    fn a_steady_walk_and_turn_are_tracked_and_extrapolated() {
+        let mut t = tracker();
+        let (v, w) = (0.15, 0.3);
+        for k in 0..90u64 {
+            let s = k as f64 / 30.0;
+            t.update(Instant::from_micros(1_000_000 + k * 33_333), &pose(v * s, w * s));
+        }
+        let vel = t.velocity().unwrap();
+        assert!((vel[0] - v).abs() < 1e-3 && vel[1].abs() < 1e-6, "{vel:?}");
+        assert!((vel[5] - w).abs() < 1e-3 && vel[3].abs() < 1e-6, "{vel:?}");
+        // 50 ms after the last capture: the pose has moved on by v · 50 ms.
+        let last = Instant::from_micros(1_000_000 + 89 * 33_333);
+        let m = t.predict(last + Duration::from_millis(50)).unwrap();
+        let s = 89.0 / 30.0 + 0.05;
+        assert!((m.pose.translation.x - v * s).abs() < 1e-4, "{}", m.pose.translation.x);
+        assert!(m.pose.rotation.angle_to(&pose(v * s, w * s).rotation) < 1e-4);
+        assert_eq!(m.fade, 1.0);
+    }
+
+    #[test]
+    fn the_velocity_fades_with_the_estimates_age_and_restarts_after_a_gap() {
+        let mut t = tracker();
+        for k in 0..60u64 {
+            t.update(Instant::from_micros(k * 33_333), &pose(0.1 * k as f64 / 30.0, 0.0));
+        }
+        let last = Instant::from_micros(59 * 33_333);
+        let fresh = t.predict(last + Duration::from_millis(100)).unwrap();
+        let half = t.predict(last + Duration::from_millis(175)).unwrap();
+        let stale = t.predict(last + Duration::from_millis(250)).unwrap();
+        assert_eq!(fresh.fade, 1.0);
+        assert!((half.fade - 0.5).abs() < 1e-9, "{}", half.fade);
+        assert_eq!(stale.fade, 0.0);
+        assert!(stale.linear.norm() == 0.0);
+        // The prediction stops moving once faded out: 100 ms full, then half of 150 ms.
+        let far = t.predict(last + Duration::from_secs(5)).unwrap();
+        let expect = t.predict(last).unwrap().pose.translation.x + t.velocity().unwrap()[0] * 0.175;
+        assert!((far.pose.translation.x - expect).abs() < 1e-12);
+        // A gap beyond the stale age: the track starts again at rest.
+        t.update(last + Duration::from_millis(300), &pose(0.5, 0.0));
+        assert_eq!(t.velocity().unwrap()[0], 0.0);
+    }
+
+    #[test]
+    fn noise_alone_gives_a_small_velocity() {
+        // A person standing still, estimates with white noise of the configured 1 mm: the
+        // tracked speed's spread, and its worst over 20 s. With the default acceleration
+        // sigma (0.1 m/s²) the filter passes about 3.4 mm/s of speed per mm of white noise
+        // (18 mm/s at 1 m/s²), below the feedforward's dead band of 10 mm/s; the simulator's
+        // CNN, standing still, is 0.5-0.9 mm and correlated frame to frame.
+        let p = PredictiveParams {
+            measurement_sigma: LinAng {
+                linear: 0.001,
+                angular: 0.005,
+            },
+            ..PredictiveParams::default()
+        };
+        let mut t = GraspTracker::new(p, Duration::from_millis(250));
+        let mut rng = 0x1234_5678_9abc_def0u64;
+        let mut normal = || {
+            let mut s = 0.0;
+            for _ in 0..12 {
+                rng ^= rng >> 12;
+                rng ^= rng << 25;
+                rng ^= rng >> 27;
+                s += (rng.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64;
+            }
+            s - 6.0
+        };
+        let (mut worst, mut sum2, mut n): (f64, f64, f64) = (0.0, 0.0, 0.0);
+        for k in 0..600u64 {
+            t.update(Instant::from_micros(k * 33_333), &pose(0.001 * normal(), 0.005 * normal()));
+            if k > 30 {
+                let v = t.velocity().unwrap()[0];
+                worst = worst.max(libm::fabs(v));
+                sum2 += v * v;
+                n += 1.0;
+            }
+        }
+        let sigma = libm::sqrt(sum2 / n);
+        assert!(sigma > 0.002 && sigma < 0.005 && worst < 0.015, "σ {sigma} m/s, worst {worst} m/s");
+    }
+}
