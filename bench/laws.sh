@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The two control laws side by side: every scenario in virtual time with the shipped CNN
-# (config/sim.toml, seed 1: deterministic, the same numbers on every machine and build), once
+# (config/sim.toml, seed 1: deterministic, the same numbers on every run on one machine), once
 # with `core.law = "proportional"` (the paper's) and once with "predictive", then one Markdown
 # table: the true deformation's distance from rest per axis (median / p95 / max), faults, the
 # largest command. The README's comparison table is this script's output.

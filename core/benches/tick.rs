@@ -4,7 +4,9 @@
 #![allow(missing_docs, clippy::unwrap_used)]
 
 use criterion::{BatchSize, Criterion, criterion_group, criterion_main};
-use plyfollow_core::{Controller, Deformation, Duration, Estimate, FilterKind, Instant, Operator, Params, PerAxis, PoseVec, RobotState};
+use plyfollow_core::{
+    Controller, Deformation, Duration, Estimate, FilterKind, Instant, Law, Operator, Params, PerAxis, PoseVec, RobotState,
+};
 use std::hint::black_box;
 
 const PERIOD: Duration = Duration::from_micros(8_000);
@@ -41,8 +43,8 @@ fn estimate(captured: Instant, far: bool) -> Estimate {
     }
 }
 
-fn params() -> Params {
-    let mut p = Params::default();
+fn params(law: Law) -> Params {
+    let mut p = Params { law, ..Params::default() };
     p.filter.kind = FilterKind::Butterworth2;
     p.filter.cutoff_hz = 5.0;
     p.latency_compensation = true;
@@ -58,15 +60,19 @@ fn params() -> Params {
 
 /// A controller after two seconds of following, its history full, one tick after the person
 /// moved far away: the speed limit and the acceleration limit both bind.
-fn warmed_up() -> (Controller, Instant) {
-    let mut c = Controller::new(params()).unwrap();
+fn warmed_up(law: Law) -> (Controller, Instant) {
+    let mut c = Controller::new(params(law)).unwrap();
     let mut now = Instant::from_secs(10);
     c.handle_robot_state(now, robot(now, 0));
     c.handle_operator(now, Operator::Enable);
     for k in 1..=250u64 {
         now = now + PERIOD;
         c.handle_robot_state(now, robot(now, k));
-        c.handle_estimate(now, estimate(now - Duration::from_millis(80), k > 235));
+        // Every fourth tick an estimate, as a 30 Hz camera against 125 Hz ticks: the
+        // predictive law's tracker takes each one.
+        if k % 4 == 0 || k > 235 {
+            c.handle_estimate(now, estimate(now - Duration::from_millis(80), k > 235));
+        }
         c.handle_tick(now);
         while c.poll_event().is_some() {}
     }
@@ -79,28 +85,30 @@ fn warmed_up() -> (Controller, Instant) {
 }
 
 fn bench(c: &mut Criterion) {
-    let (ctl, now) = warmed_up();
-    c.bench_function("handle_tick (butterworth, compensation, speed+accel limits)", |b| {
-        b.iter_batched_ref(
-            || ctl.clone(),
-            |ctl| black_box(ctl.handle_tick(black_box(now))),
-            BatchSize::SmallInput,
-        )
-    });
+    for (law, name) in [(Law::Proportional, ""), (Law::Predictive, ", predictive law")] {
+        let (ctl, now) = warmed_up(law);
+        c.bench_function(&format!("handle_tick (butterworth, compensation, speed+accel limits{name})"), |b| {
+            b.iter_batched_ref(
+                || ctl.clone(),
+                |ctl| black_box(ctl.handle_tick(black_box(now))),
+                BatchSize::SmallInput,
+            )
+        });
 
-    let (mut ctl, mut now) = warmed_up();
-    let mut k = 300;
-    c.bench_function("full cycle (robot state + estimate + tick + events)", |b| {
-        b.iter(|| {
-            now = now + PERIOD;
-            k += 1;
-            ctl.handle_robot_state(now, robot(now, k % 1000));
-            ctl.handle_estimate(now, estimate(now - Duration::from_millis(80), true));
-            let out = ctl.handle_tick(now);
-            while ctl.poll_event().is_some() {}
-            black_box(out)
-        })
-    });
+        let (mut ctl, mut now) = warmed_up(law);
+        let mut k = 300;
+        c.bench_function(&format!("full cycle (robot state + estimate + tick + events{name})"), |b| {
+            b.iter(|| {
+                now = now + PERIOD;
+                k += 1;
+                ctl.handle_robot_state(now, robot(now, k % 1000));
+                ctl.handle_estimate(now, estimate(now - Duration::from_millis(80), true));
+                let out = ctl.handle_tick(now);
+                while ctl.poll_event().is_some() {}
+                black_box(out)
+            })
+        });
+    }
 }
 
 criterion_group!(benches, bench);

@@ -88,11 +88,18 @@ pub struct GraspTracker {
     rotation_ref: UnitQuaternion<f64>,
     /// Capture instant of the last update; `None` before the first or after a reset.
     at: Option<Instant>,
+    /// Capture instant of the track's first estimate.
+    started: Instant,
 }
 
 /// Standard deviation of the velocity a restarted tracker assumes, m/s and rad/s: a person may
 /// already be walking when tracking starts; the filter's own dynamics take it from there.
-const START_SPEED_SIGMA: [f64; 2] = [0.3, 0.5];
+const START_SPEED_SIGMA: [f64; 2] = [0.1, 0.2];
+
+/// A new track feeds forward from zero, rising linearly to full over this span from its first
+/// capture: its first velocities are the difference of two noisy estimates (a 57 mrad/s jolt
+/// of the turn rate when following starts, in SIL, without it).
+pub const TRACK_WARM_UP: Duration = Duration::from_millis(500);
 
 impl GraspTracker {
     /// A tracker with the law's parameters; `max_gap` is the age at which an estimate counts as
@@ -109,6 +116,7 @@ impl GraspTracker {
             axes: [Axis1::default(); 6],
             rotation_ref: UnitQuaternion::identity(),
             at: None,
+            started: Instant::ZERO,
         }
     }
 
@@ -145,6 +153,7 @@ impl GraspTracker {
                 Axis1::start(pos, r * r, START_SPEED_SIGMA[i / 3])
             });
             self.at = Some(captured);
+            self.started = captured;
             return;
         };
         let dt = gap.as_secs_f64();
@@ -198,13 +207,15 @@ impl GraspTracker {
     }
 
     /// H's motion predicted to `now`: the pose extrapolated with the tracked velocity, the
-    /// velocity faded for the age of the newest estimate. `None` before the first estimate, or
-    /// for a `now` before it.
+    /// velocity faded for the age of the newest estimate and for a track younger than
+    /// [`TRACK_WARM_UP`]. `None` before the first estimate, or for a `now` before it.
     pub fn predict(&self, now: Instant) -> Option<GraspMotion> {
         let at = self.at?;
         let age = now.checked_duration_since(at)?;
-        let fade = self.fade(age);
-        let span = self.faded_span_s(age);
+        let warm = (at.saturating_duration_since(self.started).micros as f64 / TRACK_WARM_UP.micros as f64).min(1.0);
+        let fade = self.fade(age) * warm;
+        // A young track's velocity carries the prediction as little as it feeds forward.
+        let span = self.faded_span_s(age) * warm;
         let pos = |i: usize| self.axes[i].x[0] + self.axes[i].x[1] * span;
         let vel = |i: usize| self.axes[i].x[1];
         let rotation = UnitQuaternion::from_scaled_axis(Vector3::new(pos(3), pos(4), pos(5))) * self.rotation_ref;
@@ -281,9 +292,16 @@ mod tests {
         let far = t.predict(last + Duration::from_secs(5)).unwrap();
         let expect = t.predict(last).unwrap().pose.translation.x + t.velocity().unwrap()[0] * 0.175;
         assert!((far.pose.translation.x - expect).abs() < 1e-12);
-        // A gap beyond the stale age: the track starts again at rest.
-        t.update(last + Duration::from_millis(300), &pose(0.5, 0.0));
+        // A gap beyond the stale age: the track starts again at rest, and feeds forward from
+        // nothing, in full only after the warm-up.
+        let restart = last + Duration::from_millis(300);
+        t.update(restart, &pose(0.5, 0.0));
         assert_eq!(t.velocity().unwrap()[0], 0.0);
+        assert_eq!(t.predict(restart).unwrap().fade, 0.0);
+        t.update(restart + Duration::from_millis(250), &pose(0.5, 0.0));
+        assert!((t.predict(restart + Duration::from_millis(250)).unwrap().fade - 0.5).abs() < 1e-9);
+        t.update(restart + TRACK_WARM_UP, &pose(0.5, 0.0));
+        assert_eq!(t.predict(restart + TRACK_WARM_UP).unwrap().fade, 1.0);
     }
 
     #[test]
