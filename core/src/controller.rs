@@ -15,7 +15,7 @@ use crate::filter::ErrorFilter;
 use crate::history::PoseHistory;
 use crate::limits::{Twist, limit_acceleration, limit_speed};
 use crate::params::{Law, ParamError, Params};
-use crate::predict::GraspTracker;
+use crate::predict::{GraspTracker, OscillationGuard};
 use crate::time::{Duration, Instant};
 use core::fmt;
 use heapless::Deque;
@@ -548,6 +548,8 @@ pub struct Controller {
     /// The person's grasp motion in base (fed by every accepted estimate, used by
     /// [`Law::Predictive`]).
     tracker: GraspTracker,
+    /// Fades the feedforward on an axis where it oscillates.
+    guard: OscillationGuard,
     history: PoseHistory,
     robot: Option<RobotFlags>,
     robot_pose: Option<Isometry3<f64>>,
@@ -580,6 +582,7 @@ impl Controller {
             command: Twist::ZERO,
             filter: ErrorFilter::new(&params.filter, params.control_period_us.as_secs_f64()),
             tracker: GraspTracker::new(params.predictive, params.watchdog.hold_after_us),
+            guard: OscillationGuard::new(),
             history: PoseHistory::new(),
             robot: None,
             robot_pose: None,
@@ -925,6 +928,11 @@ impl Controller {
         };
         let mut mask = 0u8;
         let ff: [f64; 5] = core::array::from_fn(|i| soft(ff[i], ff_bands[i]));
+        let ff = if p.law == Law::Predictive {
+            self.guard.apply(ff, ff_bands, dt_s)
+        } else {
+            ff
+        };
         let v: [f64; 5] = core::array::from_fn(|i| {
             let fb = gains[i] * soft(e[i], bands[i]);
             if fb == 0.0 && ff[i] == 0.0 {

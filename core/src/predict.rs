@@ -90,6 +90,11 @@ pub struct GraspTracker {
     at: Option<Instant>,
     /// Capture instant of the track's first estimate.
     started: Instant,
+    /// The newest estimate of H's pose itself (not the filter's), which the prediction starts
+    /// from: the filter's position lags a moving person by its own dynamics, and inside the
+    /// proportional term's loop that lag costs phase; the estimate lags only by its delay,
+    /// which the extrapolation covers.
+    measured: Isometry3<f64>,
 }
 
 /// Standard deviation of the velocity a restarted tracker assumes, m/s and rad/s: a person may
@@ -117,6 +122,7 @@ impl GraspTracker {
             rotation_ref: UnitQuaternion::identity(),
             at: None,
             started: Instant::ZERO,
+            measured: Isometry3::identity(),
         }
     }
 
@@ -154,6 +160,7 @@ impl GraspTracker {
             });
             self.at = Some(captured);
             self.started = captured;
+            self.measured = *h;
             return;
         };
         let dt = gap.as_secs_f64();
@@ -176,6 +183,7 @@ impl GraspTracker {
             self.axes[i].correct(z, r * r);
         }
         self.at = Some(captured);
+        self.measured = *h;
     }
 
     /// The fade factor for an estimate `age` old: 1 up to `fade_after_us`, falling linearly to 0
@@ -206,7 +214,8 @@ impl GraspTracker {
         }
     }
 
-    /// H's motion predicted to `now`: the pose extrapolated with the tracked velocity, the
+    /// H's motion predicted to `now`: the newest estimate's pose extrapolated with the tracked
+    /// velocity, the
     /// velocity faded for the age of the newest estimate and for a track younger than
     /// [`TRACK_WARM_UP`]. `None` before the first estimate, or for a `now` before it.
     pub fn predict(&self, now: Instant) -> Option<GraspMotion> {
@@ -216,11 +225,14 @@ impl GraspTracker {
         let fade = self.fade(age) * warm;
         // A young track's velocity carries the prediction as little as it feeds forward.
         let span = self.faded_span_s(age) * warm;
-        let pos = |i: usize| self.axes[i].x[0] + self.axes[i].x[1] * span;
         let vel = |i: usize| self.axes[i].x[1];
-        let rotation = UnitQuaternion::from_scaled_axis(Vector3::new(pos(3), pos(4), pos(5))) * self.rotation_ref;
+        let moved = Vector3::new(vel(0), vel(1), vel(2)) * span;
+        let turned = UnitQuaternion::from_scaled_axis(Vector3::new(vel(3), vel(4), vel(5)) * span);
         Some(GraspMotion {
-            pose: Isometry3::from_parts(Translation3::new(pos(0), pos(1), pos(2)), rotation),
+            pose: Isometry3::from_parts(
+                Translation3::from(self.measured.translation.vector + moved),
+                turned * self.measured.rotation,
+            ),
             linear: Vector3::new(vel(0), vel(1), vel(2)) * fade,
             angular: Vector3::new(vel(3), vel(4), vel(5)) * fade,
             fade,
@@ -342,5 +354,127 @@ mod tests {
         }
         let sigma = libm::sqrt(sum2 / n);
         assert!(sigma > 0.002 && sigma < 0.005 && worst < 0.015, "σ {sigma} m/s, worst {worst} m/s");
+    }
+}
+
+/// How fast the guard forgets a reversal of the feedforward, s (its count decays by 1/e in this
+/// time).
+pub const GUARD_MEMORY_S: f64 = 1.5;
+/// Reversals within about [`GUARD_MEMORY_S`] that mean the feedforward oscillates: a person
+/// wandering at 0.2 Hz reverses every 2.5 s (a steady count of about 1.2), the limit cycles
+/// seen in SIL at 1.4–1.7 Hz three times a second (a count above 4).
+pub const GUARD_REVERSALS: f64 = 3.0;
+/// Time for an oscillating axis's feedforward to fade out, and for it to come back once the
+/// reversals stop, s.
+pub const GUARD_FADE_S: [f64; 2] = [0.25, 2.0];
+
+/// Guards the feedforward against a limit cycle of its own making.
+///
+/// The feedforward differentiates the estimated grasp pose, and the estimate of a moving ply
+/// is not the estimate of a still one: where a model over-reads the motion the robot itself
+/// causes, the feedforward feeds the robot's motion back with a gain above one and the loop
+/// oscillates (SIL: the shipped CNN on the stiffer prepreg, ±100 mm/s at 1.4 Hz). A person does
+/// not reverse three times a second, so per axis of R the guard counts the reversals of the
+/// feedforward's sign (a count that decays with [`GUARD_MEMORY_S`]); above [`GUARD_REVERSALS`]
+/// the axis's feedforward fades to zero, and it returns slowly once the count has decayed. It
+/// only ever scales the feedforward down, so every property of the limits holds.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct OscillationGuard {
+    count: [f64; 5],
+    sign: [i8; 5],
+    weight: [f64; 5],
+}
+
+impl Default for OscillationGuard {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl OscillationGuard {
+    /// A guard with full weight and no reversals seen.
+    pub const fn new() -> Self {
+        OscillationGuard {
+            count: [0.0; 5],
+            sign: [0; 5],
+            weight: [1.0; 5],
+        }
+    }
+
+    /// Takes this tick's feedforward (after its dead band), `dt_s` after the previous tick, and
+    /// returns it scaled by the guard's weight per axis. Only values beyond `swing` per axis
+    /// count as a sign (the feedforward's dead band: the noise of a person standing still
+    /// flickers just past the band, and its reversals are not a limit cycle).
+    pub fn apply(&mut self, ff: [f64; 5], swing: [f64; 5], dt_s: f64) -> [f64; 5] {
+        let dt = if dt_s > 0.0 { dt_s } else { 0.0 };
+        let decay = libm::exp(-dt / GUARD_MEMORY_S);
+        core::array::from_fn(|i| {
+            self.count[i] *= decay;
+            let s: i8 = if ff[i] > swing[i] {
+                1
+            } else if ff[i] < -swing[i] {
+                -1
+            } else {
+                0
+            };
+            if s != 0 {
+                if self.sign[i] != 0 && s != self.sign[i] {
+                    self.count[i] += 1.0;
+                }
+                self.sign[i] = s;
+            }
+            let w = &mut self.weight[i];
+            *w = if self.count[i] > GUARD_REVERSALS {
+                (*w - dt / GUARD_FADE_S[0]).max(0.0)
+            } else {
+                (*w + dt / GUARD_FADE_S[1]).min(1.0)
+            };
+            ff[i] * *w
+        })
+    }
+
+    /// The weight per axis, 0 (faded out) … 1.
+    pub fn weights(&self) -> [f64; 5] {
+        self.weight
+    }
+}
+
+#[cfg(test)]
+mod guard_tests {
+    use super::*;
+
+    fn run(freq_hz: f64, secs: f64) -> f64 {
+        let mut g = OscillationGuard::new();
+        let dt = 0.008;
+        for k in 0..(secs / dt) as usize {
+            let v = 0.1 * libm::sin(2.0 * core::f64::consts::PI * freq_hz * k as f64 * dt);
+            g.apply([v, 0.0, 0.0, 0.0, 0.0], [0.01; 5], dt);
+        }
+        g.weights()[0]
+    }
+
+    #[test]
+    fn a_limit_cycle_fades_out_and_a_wandering_person_does_not() {
+        assert_eq!(run(1.4, 6.0), 0.0, "1.4 Hz must fade out");
+        assert_eq!(run(0.2, 30.0), 1.0, "a person reversing every 2.5 s keeps the feedforward");
+        assert_eq!(run(0.5, 30.0), 1.0, "one reversal a second keeps it");
+        // After the oscillation stops, it comes back within the memory plus the fade-in.
+        let mut g = OscillationGuard::new();
+        for k in 0..750 {
+            let v = 0.1 * libm::sin(2.0 * core::f64::consts::PI * 1.4 * k as f64 * 0.008);
+            g.apply([v; 5], [0.01; 5], 0.008);
+        }
+        assert_eq!(g.weights(), [0.0; 5]);
+        for _ in 0..((2.0 * GUARD_MEMORY_S + GUARD_FADE_S[1] + 0.5) / 0.008) as usize {
+            g.apply([0.05; 5], [0.01; 5], 0.008);
+        }
+        assert_eq!(g.weights(), [1.0; 5]);
+        // Flicker within the swing, however fast, is not an oscillation.
+        let mut g = OscillationGuard::new();
+        for k in 0..2000 {
+            let v = if k % 2 == 0 { 0.009 } else { -0.009 };
+            g.apply([v; 5], [0.01; 5], 0.008);
+        }
+        assert_eq!(g.weights(), [1.0; 5]);
     }
 }

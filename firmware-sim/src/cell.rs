@@ -55,6 +55,8 @@ pub struct CellOptions {
     pub render: Option<bool>,
     /// The control law instead of the file's `core.law`.
     pub law: Option<plyfollow_core::Law>,
+    /// The ply's material preset instead of the file's `sim.ply.material`.
+    pub material: Option<String>,
     /// Edits of the configuration after loading (tests).
     pub edit: Option<fn(&mut Config, &mut SimConfig)>,
 }
@@ -71,6 +73,7 @@ impl CellOptions {
             cell: None,
             render: None,
             law: None,
+            material: None,
             edit: None,
         }
     }
@@ -379,6 +382,7 @@ pub(crate) struct CellSpec<'a> {
     pub(crate) cell: Option<&'a str>,
     pub(crate) render: bool,
     pub(crate) law: Option<plyfollow_core::Law>,
+    pub(crate) material: Option<&'a str>,
     pub(crate) edit: Option<fn(&mut Config, &mut SimConfig)>,
 }
 
@@ -411,6 +415,10 @@ impl CellSpec<'_> {
         adjust(&mut config, &mut sim_cfg);
         if let Some(law) = self.law {
             config.core.law = law;
+        }
+        if let Some(m) = self.material {
+            sim_cfg.ply.material = m.to_owned();
+            sim_cfg.ply.custom_material = None;
         }
         sim_cfg.camera.render = self.render;
         if let Some(edit) = self.edit {
@@ -468,6 +476,7 @@ impl SilCell {
             cell: opts.cell.as_deref(),
             render,
             law: opts.law,
+            material: opts.material.as_deref(),
             edit: opts.edit,
         };
         let Prepared {

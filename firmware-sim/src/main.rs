@@ -170,6 +170,10 @@ struct DemoArgs {
     /// and draws them on one plot (demo-<scenario>-laws.png) with a table (compare-<scenario>.md).
     #[arg(long, value_enum)]
     law: Option<LawArg>,
+    /// The ply's material preset instead of the file's sim.ply.material (prepreg,
+    /// prepreg_stiff, cotton, cotton_60x90).
+    #[arg(long)]
+    material: Option<String>,
     #[command(flatten)]
     zenoh: ZenohArgs,
 }
@@ -209,6 +213,10 @@ struct DatasetArgs {
     /// dataset.floor_z_jitter_m; 0: one floor height, which a CNN learns as a z cue).
     #[arg(long)]
     floor_jitter_m: Option<f64>,
+    /// The ply's material preset (overrides ply.material: prepreg, prepreg_stiff, cotton,
+    /// cotton_60x90).
+    #[arg(long)]
+    material: Option<String>,
     /// Seed of the pose sample and the sensor noise (overrides seed).
     #[arg(long)]
     seed: Option<u64>,
@@ -424,6 +432,7 @@ fn run_demo(args: DemoArgs) -> Result<()> {
         seed,
         record,
         law,
+        material,
         zenoh,
     } = args;
     let (law, both) = match law {
@@ -458,6 +467,7 @@ fn run_demo(args: DemoArgs) -> Result<()> {
             scenario: Some(scenario),
             estimator,
             law,
+            material,
             ..VirtualOptions::new(config, seed)
         };
         if both {
@@ -472,6 +482,7 @@ fn run_demo(args: DemoArgs) -> Result<()> {
         estimator,
         zenoh,
         law,
+        material,
         ..CellOptions::new(config)
     };
     let rt = plyfollow_io::util::runtime(2).context("starting the async runtime")?;
@@ -493,11 +504,16 @@ fn generate_dataset(args: DatasetArgs) -> Result<()> {
         threads,
         body_visible,
         floor_jitter_m,
+        material,
         seed,
         quiet,
     } = args;
     let cfg = load(&config)?;
     let mut file = cfg.config.clone();
+    if let Some(m) = material {
+        file.ply.material = m;
+        file.ply.custom_material = None;
+    }
     if let Some(b) = body_visible {
         file.dataset.body_visible = b;
     }

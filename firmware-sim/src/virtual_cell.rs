@@ -189,6 +189,8 @@ pub struct VirtualOptions {
     pub modbus: ModbusOptions,
     /// The control law instead of the file's `core.law`.
     pub law: Option<plyfollow_core::Law>,
+    /// The ply's material preset instead of the file's `sim.ply.material`.
+    pub material: Option<String>,
     /// Edits of the configuration after loading (tests).
     pub edit: Option<fn(&mut Config, &mut SimConfig)>,
 }
@@ -206,6 +208,7 @@ impl VirtualOptions {
             net: NetOptions::default(),
             modbus: ModbusOptions::default(),
             law: None,
+            material: None,
             edit: None,
         }
     }
@@ -439,6 +442,7 @@ impl VirtualCell {
             cell: None,
             render: matches!(options.estimator, EstimatorChoice::Model(_)),
             law: options.law,
+            material: options.material.as_deref(),
             edit: options.edit,
         };
         let Prepared {

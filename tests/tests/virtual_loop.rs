@@ -324,11 +324,12 @@ fn mean_between(values: impl Iterator<Item = (f64, Deformation)>, from_s: f64, t
 
 /// The shipped CNN estimating, in virtual time, with `law`, through the whole of `scenario`;
 /// returns the summary, the record and the scenario's segments.
-fn run_with_cnn(scenario: &str, law: Law) -> (Summary, Record, Vec<Segment>, Deformation, PerAxis) {
+fn run_with_cnn(scenario: &str, law: Law, material: Option<&str>) -> (Summary, Record, Vec<Segment>, Deformation, PerAxis) {
     let mut o = VirtualOptions::new(shipped_config(), 1);
     o.scenario = Some(scenario.to_owned());
     o.estimator = EstimatorChoice::Model(None);
     o.law = Some(law);
+    o.material = material.map(str::to_owned);
     let mut c = VirtualCell::new(o).unwrap_or_else(|e| panic!("building the virtual cell: {}", plyfollow_io::error_report(&e)));
     let hint = c.replay_hint(scenario);
     assert!(c.enable(5.0).unwrap(), "the core did not leave Disabled; replay: {hint}");
@@ -350,19 +351,29 @@ fn root() -> std::path::PathBuf {
 /// closely"): `follow_demo` within p95 20 mm / max 35 mm on every translation and rz p95 2°, the
 /// wander within p95 30 mm, no fault; and after every stop the ply back at rest: the estimate the
 /// core acts on inside the dead band (+ 2 mm / 0.2° of filter lag) and the true ply inside it
-/// plus the model's own error on that pose (6 mm / 1°).
+/// plus the model's own error on that pose (6 mm / 1°); and the robot still (under 20 mm/s) in
+/// the last second of every hold. The stillness is also checked on the stiffer prepreg, which
+/// the model over-reads in motion: there the feedforward set up a limit cycle until the core's
+/// oscillation guard.
 #[test]
 fn the_predictive_law_keeps_the_ply_close_with_the_shipped_cnn_in_virtual_time() {
-    let cases = [("follow_demo", 0.020, 0.035, Some(2.0)), ("wander", 0.030, f64::INFINITY, None)];
+    let cases = [
+        ("follow_demo", None, 0.020, 0.035, Some(2.0)),
+        ("wander", None, 0.030, f64::INFINITY, None),
+        ("follow_demo", Some("prepreg_stiff"), f64::INFINITY, f64::INFINITY, None),
+    ];
     let results: Vec<_> = std::thread::scope(|s| {
         let handles: Vec<_> = cases
             .iter()
-            .map(|&(name, p95, max, rz)| s.spawn(move || (name, p95, max, rz, run_with_cnn(name, Law::Predictive))))
+            .map(|&(name, material, p95, max, rz)| {
+                s.spawn(move || (name, material, p95, max, rz, run_with_cnn(name, Law::Predictive, material)))
+            })
             .collect();
         handles.into_iter().map(|h| h.join().unwrap()).collect()
     });
     let mut failures = Vec::new();
-    for (name, p95, max, rz_p95, (s, r, segments, reference, band)) in results {
+    for (name, material, p95, max, rz_p95, (s, r, segments, reference, band)) in results {
+        let name = format!("{name} ({})", material.unwrap_or("prepreg"));
         eprint!("{}", s.to_text());
         if !s.faults.is_empty() || s.time_holding_s > 0.5 {
             failures.push(format!("{name}: faults {:?}, {:.1} s holding", s.faults, s.time_holding_s));
@@ -387,7 +398,22 @@ fn the_predictive_law_keeps_the_ply_close_with_the_shipped_cnn_in_virtual_time()
                 Segment::Hold { duration_s } => (*duration_s, true),
                 Segment::Move { duration_s, .. } | Segment::RandomWalk { duration_s, .. } => (*duration_s, false),
             };
-            if is_hold && moved {
+            if is_hold {
+                let still = r
+                    .commands
+                    .iter()
+                    .filter(|(t, _)| *t >= at + duration - 1.0 && *t < at + duration)
+                    .map(|(_, c)| (c.twist[0].powi(2) + c.twist[1].powi(2) + c.twist[2].powi(2)).sqrt())
+                    .fold(0.0, f64::max);
+                if still > 0.020 {
+                    failures.push(format!(
+                        "{name}: the robot moves at {:.0} mm/s in the last second of the hold ending at {:.1} s",
+                        still * 1e3,
+                        at + duration
+                    ));
+                }
+            }
+            if is_hold && moved && material.is_none() {
                 let (from, to) = (at + duration - 0.5, at + duration);
                 let est = mean_between(r.estimates.iter().map(|e| (e.0, e.2.value)), from, to);
                 let truth = mean_between(r.truth.iter().copied(), from, to);

@@ -81,7 +81,7 @@ fn default_cell() -> String {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PlySection {
-    /// A material preset: `prepreg`, `prepreg_stiff` or `cotton`.
+    /// A material preset: `prepreg`, `prepreg_stiff`, `cotton` or `cotton_60x90`.
     pub material: String,
     /// A material of your own; when given it replaces the preset.
     pub custom_material: Option<Material>,

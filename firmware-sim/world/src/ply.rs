@@ -173,11 +173,13 @@ pub struct Material {
 
 impl Material {
     /// The names [`Material::preset`] knows.
-    pub const PRESET_NAMES: [&'static str; 3] = ["prepreg", "prepreg_stiff", "cotton"];
+    pub const PRESET_NAMES: [&'static str; 4] = ["prepreg", "prepreg_stiff", "cotton", "cotton_60x90"];
 
     /// A preset by name: `"prepreg"` (the paper's 60×90 cm, 0.45 mm carbon-fibre prepreg, rest
     /// span 0.60 m), `"prepreg_stiff"` (a stiffer, heavier, more reflective prepreg of the same
-    /// size), `"cotton"` (the 38×130 cm cotton fabric, rest span 1.05 m). `None` for other names.
+    /// size), `"cotton"` (the 38×130 cm cotton fabric, rest span 1.05 m), `"cotton_60x90"` (that
+    /// cotton cut to the prepreg's 60×90 cm with its 0.60 m rest span: the paper's Sec. 3.6 tests
+    /// its prepreg model on a cotton ply of the same dimensions). `None` for other names.
     ///
     /// The areal masses follow from thickness × density (≈ 1.4 g/cm³ for uncured prepreg, a
     /// 150 g/m² cotton); the bending rigidities from a cantilever bending length of 7 cm
@@ -228,6 +230,13 @@ impl Material {
                 air_drag_coefficient: 1.2,
                 reflectivity: 0.0,
                 rest_span_m: 1.05,
+            }),
+            "cotton_60x90" => Some(Material {
+                name: "cotton_60x90".into(),
+                width_m: 0.60,
+                length_m: 0.90,
+                rest_span_m: 0.60,
+                ..Material::preset("cotton")?
             }),
             _ => None,
         }
