@@ -894,8 +894,9 @@ impl Controller {
     /// (before its dead band): the newest estimate in the robot's current frame and no
     /// feedforward for the proportional law; the tracked grasp predicted to `now`, in the
     /// robot's current frame, and the velocity R needs to keep it, for the predictive law.
-    fn law_input(&self, now: Instant) -> Option<(Deformation, [f64; 5])> {
-        let d = self.current_deformation()?;
+    /// `current` is [`Self::current_deformation`], which the caller has already computed.
+    fn law_input(&self, now: Instant, current: Option<Deformation>) -> Option<(Deformation, [f64; 5])> {
+        let d = current?;
         if self.params.law != Law::Predictive {
             return Some((d, [0.0; 5]));
         }
@@ -992,7 +993,7 @@ impl Controller {
         let mut limits = ActiveLimits::default();
         let deformation = self.current_deformation();
         let mut feedforward = PerAxis::default();
-        let desired = match (self.state, self.law_input(now)) {
+        let desired = match (self.state, self.law_input(now, deformation)) {
             (State::Following, Some((d, ff))) => {
                 let (t, mask, used) = self.control_law(&d, ff, dt_s);
                 limits.dead_band = mask;

@@ -251,7 +251,7 @@ impl Default for Params {
             filter: FilterParams::default(),
             limits: LimitParams::default(),
             envelope: Envelope::default(),
-            max_spread: PerAxis::split(0.03, 5.0f64.to_radians()),
+            max_spread: PerAxis::split(0.015, 2.5f64.to_radians()),
             watchdog: WatchdogParams::default(),
             latency_compensation: true,
             flange_to_r: PoseVec::IDENTITY,

@@ -131,11 +131,6 @@ impl GraspTracker {
         self.at = None;
     }
 
-    /// Whether a track is running.
-    pub fn is_tracking(&self) -> bool {
-        self.at.is_some()
-    }
-
     fn sigma(&self, i: usize) -> (f64, f64) {
         let p = &self.params;
         if i < 3 {

@@ -220,6 +220,10 @@ struct DatasetArgs {
     /// Seed of the pose sample and the sensor noise (overrides seed).
     #[arg(long)]
     seed: Option<u64>,
+    /// Replace or add a key of the file, KEY=VALUE with VALUE in TOML syntax (repeatable), e.g.
+    /// `--set sim.camera.sensor.noise_a_mm=1.0`; applied before the options above.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    sets: Vec<String>,
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
@@ -506,9 +510,10 @@ fn generate_dataset(args: DatasetArgs) -> Result<()> {
         floor_jitter_m,
         material,
         seed,
+        sets,
         quiet,
     } = args;
-    let cfg = load(&config)?;
+    let cfg = SimConfig::load_with(&config, &sets)?;
     let mut file = cfg.config.clone();
     if let Some(m) = material {
         file.ply.material = m;

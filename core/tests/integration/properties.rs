@@ -85,7 +85,8 @@ fn operator() -> impl Strategy<Value = Operator> {
 }
 
 fn input() -> impl Strategy<Value = Input> {
-    let spread = prop_oneof![20 => proptest::array::uniform5(0.0..0.03f64), 1 => proptest::array::uniform5(value(0.0..1.0))];
+    // Mostly below the default max_spread (1.5 cm, 2.5°), now and then anything.
+    let spread = prop_oneof![20 => proptest::array::uniform5(0.0..0.015f64), 1 => proptest::array::uniform5(value(0.0..1.0))];
     let est_age = prop_oneof![20 => 20_000..150_000i64, 2 => 150_000..1_500_000i64, 1 => -20_000..0i64, 1 => Just(0i64)];
     let robot_age = prop_oneof![20 => 0..8_000i64, 1 => 8_000..300_000i64, 1 => -5_000..0i64];
     let pose = (

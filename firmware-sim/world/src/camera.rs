@@ -601,6 +601,11 @@ impl OwnedMesh {
 /// default.
 ///
 /// Per pixel, in this order:
+/// 0. **Flying pixels** (mixed returns at depth edges, as time-of-flight sensors give them):
+///    where one of the four neighbours' true depths differs from the pixel's by more than
+///    `flying_pixel_min_jump_m`, the pixel reads, with probability `flying_pixel_probability`, a
+///    depth drawn uniformly between its own and that neighbour's (the neighbour with the largest
+///    jump; a neighbour that sees nothing does not count). Off by default (probability 0).
 /// 1. **Range window**: a true depth outside `[min_range_m, max_range_m]` reads 0. (Azure Kinect
 ///    operating ranges: WFOV 2×2 binned 0.25–2.88 m, NFOV 2×2 binned 0.5–5.46 m.)
 /// 2. **Grazing incidence**: with θ the angle between the viewing ray and the surface normal, the
@@ -645,6 +650,10 @@ pub struct SensorModel {
     pub dark_spot_strength: f64,
     /// Size of the dark-spot blobs: lattice spacing of the value noise, pixels (default 12).
     pub dark_spot_cell_px: f64,
+    /// Probability that a pixel at a depth edge reads a mixed depth, in [0, 1] (default 0: off).
+    pub flying_pixel_probability: f64,
+    /// Smallest jump of true depth to a neighbour that makes a depth edge, metres (default 0.05).
+    pub flying_pixel_min_jump_m: f64,
 }
 
 impl Default for SensorModel {
@@ -660,6 +669,8 @@ impl Default for SensorModel {
             dark_spot_full_deg: 65.0,
             dark_spot_strength: 0.6,
             dark_spot_cell_px: 12.0,
+            flying_pixel_probability: 0.0,
+            flying_pixel_min_jump_m: 0.05,
         }
     }
 }
@@ -732,6 +743,12 @@ impl SensorModel {
         }
         if !(self.dark_spot_cell_px >= 1.0 && self.dark_spot_cell_px <= 1e6) {
             return bad("dark_spot_cell_px", self.dark_spot_cell_px);
+        }
+        if !(0.0..=1.0).contains(&self.flying_pixel_probability) {
+            return bad("flying_pixel_probability", self.flying_pixel_probability);
+        }
+        if !(self.flying_pixel_min_jump_m.is_finite() && self.flying_pixel_min_jump_m > 0.0) {
+            return bad("flying_pixel_min_jump_m", self.flying_pixel_min_jump_m);
         }
         Ok(())
     }
@@ -1056,10 +1073,37 @@ impl Renderer {
     }
 
     /// Turns the z-buffer into the output image through the sensor model.
+    /// The depth pixel (u, v) of true depth `z` reads under the flying-pixel step (see
+    /// [`SensorModel`]): `z` itself away from depth edges or when the draw says no.
+    fn flying_depth(&self, u: usize, v: usize, z: f64, sensor: &SensorModel, key: u64) -> f64 {
+        let idx = v * self.width + u;
+        let mut far = 0.0;
+        let mut jump = sensor.flying_pixel_min_jump_m;
+        let neighbours = [
+            (u > 0).then(|| idx - 1),
+            (u + 1 < self.width).then(|| idx + 1),
+            (v > 0).then(|| idx - self.width),
+            (v + 1 < self.height).then(|| idx + self.width),
+        ];
+        for n in neighbours.into_iter().flatten() {
+            let w = self.inv_depth[n];
+            if w > 0.0 && (1.0 / w - z).abs() > jump {
+                jump = (1.0 / w - z).abs();
+                far = 1.0 / w;
+            }
+        }
+        if far == 0.0 || unit_hash(key, 2 * idx as u64) >= sensor.flying_pixel_probability {
+            return z;
+        }
+        z + (far - z) * unit_hash(key, 2 * idx as u64 + 1)
+    }
+
     fn apply_sensor(&mut self, meshes: &[Mesh<'_>], sensor: &SensorModel, seed: u64, out: &mut DepthImage) {
         let noise_key = mix64(seed ^ 0x3c6e_f372_fe94_f82b);
         let drop_key = mix64(seed ^ 0x6a09_e667_f3bc_c908);
         let spot_key = mix64(seed ^ 0xbb67_ae85_84ca_a73b);
+        let fly_key = mix64(seed ^ 0x3c6e_f372_fe94_f82c);
+        let flying = sensor.flying_pixel_probability > 0.0;
         let noisy = sensor.noise_a_mm > 0.0 || sensor.noise_b_mm_per_m2 > 0.0;
 
         // Grazing band and dark-spot ramp, both as smoothsteps in cos θ between their two angles.
@@ -1100,7 +1144,10 @@ impl Renderer {
                 if w <= 0.0 {
                     continue;
                 }
-                let z = 1.0 / w;
+                let mut z = 1.0 / w;
+                if flying {
+                    z = self.flying_depth(u, v, z, sensor, fly_key);
+                }
                 if z < sensor.min_range_m || z > sensor.max_range_m {
                     continue;
                 }

@@ -77,6 +77,32 @@ fn default_cell() -> String {
     plyfollow_io::keys::DEFAULT_CELL.to_owned()
 }
 
+/// Applies one `dotted.key=VALUE` to a parsed file; the error is (key, problem).
+fn apply_set(table: &mut toml::Table, set: &str) -> Result<(), (String, String)> {
+    let Some((key, value)) = set.split_once('=') else {
+        return Err((set.to_owned(), "expected KEY=VALUE".to_owned()));
+    };
+    let key = key.trim();
+    let parts: Vec<&str> = key.split('.').collect();
+    if parts.iter().any(|p| p.is_empty()) {
+        return Err((key.to_owned(), "an empty part in the dotted key".to_owned()));
+    }
+    let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {}", value.trim()))
+        .map_err(|e| (key.to_owned(), format!("the value is not TOML: {}", e.message())))?
+        .remove("v")
+        .ok_or_else(|| (key.to_owned(), "no value".to_owned()))?;
+    let (last, path) = parts.split_last().ok_or_else(|| (key.to_owned(), "no key".to_owned()))?;
+    let mut at = table;
+    for (k, p) in path.iter().enumerate() {
+        let next = at.entry((*p).to_owned()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        at = next
+            .as_table_mut()
+            .ok_or_else(|| (parts[..=k].join("."), "is a value, not a table".to_owned()))?;
+    }
+    at.insert((*last).to_owned(), value);
+    Ok(())
+}
+
 /// `[ply]`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -198,6 +224,28 @@ pub struct DatasetSection {
     /// With one floor height a CNN learns the floor's distance as a cue for z, and reads a
     /// robot that has lifted (the floor further away) as a ply pushed down.
     pub floor_z_jitter_m: f64,
+    /// Each pose rolls the robot and the person together about H's y axis (the line from the
+    /// robot's edge to the person's) by a seeded uniform angle in ±this, degrees; the label,
+    /// which is relative, is unchanged. With 0 the robot alone rolls (H stays level), so the
+    /// floor's slant in the image tells a CNN the label's ry — a cue that a person who rolls the
+    /// ply, with the robot level, does not give.
+    pub shared_roll_deg: f64,
+    /// Each frame's camera sits off its configured mounting (`camera.eye`) by a seeded uniform
+    /// offset in ±this per axis of the flange frame, metres (a mounting error).
+    pub camera_offset_jitter_m: f64,
+    /// Each frame's camera is turned from its configured mounting by a seeded rotation vector
+    /// with components uniform in ±this about its own axes, degrees (a mounting error).
+    pub camera_angle_jitter_deg: f64,
+    /// Each frame's flying-pixel probability (`camera.sensor.flying_pixel_probability`) is drawn
+    /// uniformly in [0, this] (seeded); 0: the sensor's own value for every frame.
+    pub flying_pixels_up_to: f64,
+    /// Each pose's person is another: the hands' height above the floor (`world.body.hand_height_m`)
+    /// and the torso's distance behind them (`world.body.torso_distance_m`) each off by a seeded
+    /// uniform offset in ±this, metres (the torso at least 0.05 m behind the hands).
+    pub body_jitter_m: f64,
+    /// Each unit of work (`chunk_poses` poses) cuts the ply wider or narrower by a seeded uniform
+    /// factor in 1 ± this (0.1: ±10 %; only the width, the rest is the material's).
+    pub ply_width_jitter: f64,
     /// Worker threads (0 = one per core).
     pub threads: usize,
 }
@@ -215,6 +263,12 @@ impl Default for DatasetSection {
             settle_speed_m_s: 0.002,
             body_visible: false,
             floor_z_jitter_m: 0.20,
+            shared_roll_deg: 0.0,
+            camera_offset_jitter_m: 0.0,
+            camera_angle_jitter_deg: 0.0,
+            flying_pixels_up_to: 0.0,
+            body_jitter_m: 0.0,
+            ply_width_jitter: 0.0,
             threads: 0,
         }
     }
@@ -265,6 +319,36 @@ impl SimConfig {
         let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
             path: path.to_owned(),
             source,
+        })?;
+        Self::parse(&text, path)
+    }
+
+    /// Reads a file, replaces or adds keys given as `dotted.key=VALUE` (VALUE in TOML syntax,
+    /// e.g. `sim.camera.sensor.noise_a_mm=1.0` or `sim.world.body={ hand_height_m = 1.2 }`),
+    /// then checks the result as [`SimConfig::load`] does; errors name the file and the key.
+    pub fn load_with(path: &Path, sets: &[String]) -> Result<Resolved, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
+        if sets.is_empty() {
+            return Self::parse(&text, path);
+        }
+        let mut table: toml::Table = toml::from_str(&text).map_err(|source| ConfigError::Parse {
+            path: path.to_owned(),
+            source,
+        })?;
+        for set in sets {
+            apply_set(&mut table, set).map_err(|(key, problem)| ConfigError::Invalid {
+                path: path.to_owned(),
+                key,
+                problem: format!("--set {set}: {problem}"),
+            })?;
+        }
+        let text = toml::to_string(&table).map_err(|e| ConfigError::Invalid {
+            path: path.to_owned(),
+            key: "--set".to_owned(),
+            problem: e.to_string(),
         })?;
         Self::parse(&text, path)
     }
@@ -369,6 +453,12 @@ impl SimConfig {
             ("dataset.settle_max_s", d.settle_max_s, 0.0, 60.0),
             ("dataset.settle_speed_m_s", d.settle_speed_m_s, 1e-6, 1.0),
             ("dataset.floor_z_jitter_m", d.floor_z_jitter_m, 0.0, 0.5),
+            ("dataset.shared_roll_deg", d.shared_roll_deg, 0.0, 45.0),
+            ("dataset.camera_offset_jitter_m", d.camera_offset_jitter_m, 0.0, 0.1),
+            ("dataset.camera_angle_jitter_deg", d.camera_angle_jitter_deg, 0.0, 15.0),
+            ("dataset.flying_pixels_up_to", d.flying_pixels_up_to, 0.0, 1.0),
+            ("dataset.body_jitter_m", d.body_jitter_m, 0.0, 0.3),
+            ("dataset.ply_width_jitter", d.ply_width_jitter, 0.0, 0.3),
         ] {
             if !(v.is_finite() && v >= lo && v <= hi) {
                 return Err(invalid(key, format!("{v} must be in [{lo}, {hi}]")));

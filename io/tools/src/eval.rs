@@ -70,6 +70,9 @@ pub struct Errors {
     pub model: String,
     /// Per sample.
     pub samples: Vec<[f64; 6]>,
+    /// The ensemble only (empty for a member): its spread per sample, `[x, y, z]` in mm and
+    /// `[ry, rz]` in degrees, the standard deviation across the members the estimator reports.
+    pub spread: Vec<[f64; 5]>,
 }
 
 /// What an evaluation found.
@@ -227,6 +230,7 @@ pub fn evaluate(est: &mut Estimator, prepared: &Path, split: &[SplitRow], opts: 
     let mut input = vec![0f32; per_row];
     for (set, rows) in &chosen {
         let mut per_model: Vec<Vec<[f64; 6]>> = vec![Vec::with_capacity(rows.len()); members + 1];
+        let mut spread: Vec<[f64; 5]> = Vec::with_capacity(rows.len());
         for &row in rows {
             reader
                 .seek_to((row * per_row) as u64)
@@ -255,17 +259,23 @@ pub fn evaluate(est: &mut Estimator, prepared: &Path, split: &[SplitRow], opts: 
                 per_model[k].push(err(mem.to_array()));
             }
             per_model[members].push(err(e.value.to_array()));
+            let sp = e.spread.to_array();
+            spread.push([
+                sp[0] * 1000.0,
+                sp[1] * 1000.0,
+                sp[2] * 1000.0,
+                sp[3].to_degrees(),
+                sp[4].to_degrees(),
+            ]);
             bar.inc(1);
         }
         for (k, samples) in per_model.into_iter().enumerate() {
+            let ensemble = k == members;
             errors.push(Errors {
                 set: *set,
-                model: if k == members {
-                    "ensemble".to_owned()
-                } else {
-                    format!("member {k}")
-                },
+                model: if ensemble { "ensemble".to_owned() } else { format!("member {k}") },
                 samples,
+                spread: if ensemble { std::mem::take(&mut spread) } else { Vec::new() },
             });
         }
     }
@@ -549,6 +559,7 @@ mod tests {
                 set: Set::Test,
                 model: "ensemble".into(),
                 samples: vec![[10.0, -10.0, 0.0, 0.0, 1.0, -6.0], [40.0, 40.0, 0.0, 0.0, -4.0, 0.0]],
+                spread: Vec::new(),
             }],
             resolution: [30.0, 30.0, 30.0, 30.0, 5.0, 5.0],
         };

@@ -5,6 +5,7 @@
 //! `plyfollow-data` CLI lives in `src/bin/plyfollow-data/`. The deployed `plyfollow` binary
 //! links none of it.
 
+pub mod calibration;
 pub mod dataset;
 pub mod eval;
 pub mod plot;

@@ -181,7 +181,19 @@ fn prepare_split_and_eval_give_the_deployed_pipelines_numbers() {
             "row {row}: {got:?} vs {ex} {ey} {ez}"
         );
         assert!((got[5] - (v[4] - truth[4]).to_degrees()).abs() < 1e-5);
+        // The ensemble's spread per sample is the estimator's own (mm, degrees).
+        let sp = ev.errors[3].spread[k];
+        assert!(
+            (sp[0] - e.spread.x * 1000.0).abs() < 1e-9 && (sp[4] - e.spread.rz.to_degrees()).abs() < 1e-9,
+            "row {row}: {sp:?}"
+        );
     }
+    assert!(ev.errors[0].spread.is_empty(), "a member has no spread");
+    let cal = plyfollow_tools::calibration::calibrate(&ev, [30.0, 30.0, 30.0, 5.0, 5.0]);
+    assert_eq!(cal.rows.len(), 2 * 6, "two sets × six axes");
+    let cal_png = root.join("calibration.png");
+    plyfollow_tools::calibration::plot(&ev, &cal, "fixture", &cal_png).unwrap();
+    assert!(std::fs::metadata(&cal_png).unwrap().len() > 10_000);
     let table = eval::summary(&ev);
     assert_eq!(table.len(), 8 * 6);
     let png = root.join("errors.png");

@@ -26,7 +26,7 @@ use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
-use nalgebra::Isometry3;
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use plyfollow_core::Deformation;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -39,6 +39,21 @@ use crate::world::{floor_mesh, scene};
 
 /// The random stream of the floor's height (mixed with a frame's seed).
 const FLOOR_STREAM: u64 = 0xF100_0F10_0000_0001;
+/// The random stream of the shared roll (mixed with a pose's seed).
+const ROLL_STREAM: u64 = 0x7011_0000_0000_0001;
+/// The random stream of the camera's mounting error (mixed with a frame's seed; six draws).
+const MOUNT_STREAM: u64 = 0x3017_0000_0000_0001;
+/// The random stream of the flying-pixel probability (mixed with a frame's seed).
+const FLYING_STREAM: u64 = 0xF171_0000_0000_0001;
+/// The random streams of the person's body (mixed with a pose's seed; two draws).
+const BODY_STREAM: u64 = 0xB0D1_0000_0000_0001;
+/// The random stream of the ply's width (mixed with a unit's seed).
+const WIDTH_STREAM: u64 = 0x71D7_0000_0000_0001;
+
+/// A uniform draw in ±`half` from `key`.
+fn symmetric(key: u64, half: f64) -> f64 {
+    half * (2.0 * unit_interval(key) - 1.0)
+}
 
 /// `u` mapped to [0, 1).
 fn unit_interval(u: u64) -> f64 {
@@ -147,6 +162,30 @@ pub struct AcquisitionRecord {
     /// frame's seed (absent in datasets made before it existed: 0, one floor height).
     #[serde(default)]
     pub floor_z_jitter_m: f64,
+    /// The robot and the person roll together about H's y axis by a uniform angle in ±this per
+    /// pose, degrees (absent in older datasets: 0, H level).
+    #[serde(default)]
+    pub shared_roll_deg: f64,
+    /// The camera's mounting is off by a uniform offset in ±this per flange axis per frame, m
+    /// (absent in older datasets: 0).
+    #[serde(default)]
+    pub camera_offset_jitter_m: f64,
+    /// The camera's mounting is turned by a rotation vector with components uniform in ±this
+    /// per frame, degrees (absent in older datasets: 0).
+    #[serde(default)]
+    pub camera_angle_jitter_deg: f64,
+    /// Each frame's flying-pixel probability is uniform in [0, this]; 0: the sensor's own
+    /// (absent in older datasets: 0).
+    #[serde(default)]
+    pub flying_pixels_up_to: f64,
+    /// Each pose's person has hands higher or lower and a torso nearer or further by a uniform
+    /// offset in ±this, m (absent in older datasets: 0, one person).
+    #[serde(default)]
+    pub body_jitter_m: f64,
+    /// Each unit's ply is wider or narrower by a uniform factor in 1 ± this (absent in older
+    /// datasets: 0, the material's width).
+    #[serde(default)]
+    pub ply_width_jitter: f64,
 }
 
 /// The tables only the simulator writes: the ply's material and model, and how it acquired.
@@ -253,6 +292,12 @@ pub fn manifest(cfg: &Resolved) -> Result<DatasetManifest, DatasetError> {
                 body_visible: d.body_visible,
                 floor_z_m: cfg.config.world.floor_z_m,
                 floor_z_jitter_m: d.floor_z_jitter_m,
+                shared_roll_deg: d.shared_roll_deg,
+                camera_offset_jitter_m: d.camera_offset_jitter_m,
+                camera_angle_jitter_deg: d.camera_angle_jitter_deg,
+                flying_pixels_up_to: d.flying_pixels_up_to,
+                body_jitter_m: d.body_jitter_m,
+                ply_width_jitter: d.ply_width_jitter,
             },
         },
     })
@@ -428,9 +473,34 @@ impl<'a> Worker<'a> {
         })
     }
 
-    /// R in W for deformation `d` with H fixed.
-    fn robot_grasp(&self, d: &Deformation) -> Isometry3<f64> {
-        self.h_w * d.to_pose().inverse()
+    /// H in W for a pose: the rig's H rolled about its own y axis by the pose's shared roll.
+    fn human_grasp(&self, pose_seed: u64) -> Isometry3<f64> {
+        let roll = symmetric(mix(pose_seed, ROLL_STREAM), self.cfg.config.dataset.shared_roll_deg).to_radians();
+        if roll == 0.0 {
+            return self.h_w;
+        }
+        self.h_w * UnitQuaternion::from_axis_angle(&Vector3::y_axis(), roll)
+    }
+
+    /// The camera's pose in the flange frame for a frame: the configured mounting, off by the
+    /// frame's mounting error.
+    fn flange_to_camera(&self, frame_seed: u64) -> Isometry3<f64> {
+        let d = &self.cfg.config.dataset;
+        if d.camera_offset_jitter_m == 0.0 && d.camera_angle_jitter_deg == 0.0 {
+            return self.cfg.flange_to_camera;
+        }
+        let draw = |k: u64, half: f64| symmetric(mix(frame_seed, MOUNT_STREAM + k), half);
+        let shift = Translation3::new(
+            draw(0, d.camera_offset_jitter_m),
+            draw(1, d.camera_offset_jitter_m),
+            draw(2, d.camera_offset_jitter_m),
+        );
+        let turn = UnitQuaternion::from_scaled_axis(Vector3::new(
+            draw(3, d.camera_angle_jitter_deg).to_radians(),
+            draw(4, d.camera_angle_jitter_deg).to_radians(),
+            draw(5, d.camera_angle_jitter_deg).to_radians(),
+        ));
+        shift * self.cfg.flange_to_camera * turn
     }
 
     fn run(&mut self, unit: &Unit, out: &Path, part: &Path, tick: &dyn Fn()) -> Result<(), DatasetError> {
@@ -443,43 +513,76 @@ impl<'a> Worker<'a> {
         };
         let grid = &d.grid;
         let rest = self.cfg.rest;
-        let first = unit.poses[0];
-        let mut r_prev = self.robot_grasp(&grid.deformation(first, &rest));
-        let mut ply = Ply::new(&self.cfg.material, grasp, &self.cfg.config.ply.model, &r_prev, &self.h_w).map_err(ply_err(first))?;
-        ply.settle(&r_prev, &self.h_w, d.settle_max_s.max(3.0), d.settle_speed_m_s)
-            .map_err(ply_err(first))?;
         let gseed = mix(self.cfg.config.seed, fnv(&grasp.name));
-        let body_cfg = crate::person::Body {
-            visible: d.body_visible,
-            ..self.cfg.config.world.body
+        // R in W for deformation `def` with H at `h`: H = R · D.
+        let robot_grasp = |h: &Isometry3<f64>, def: &Deformation| h * def.to_pose().inverse();
+        let pose_seed = |pose: usize| mix(gseed ^ ROLL_STREAM, pose as u64);
+        let first = unit.poses[0];
+        let mut h_prev = self.human_grasp(pose_seed(first));
+        let mut r_prev = robot_grasp(&h_prev, &grid.deformation(first, &rest));
+        let mut material = self.cfg.material.clone();
+        if d.ply_width_jitter > 0.0 {
+            let unit_seed = mix(gseed ^ WIDTH_STREAM, unit.index as u64);
+            material.width_m *= 1.0 + symmetric(unit_seed, d.ply_width_jitter);
+        }
+        let mut ply = Ply::new(&material, grasp, &self.cfg.config.ply.model, &r_prev, &h_prev).map_err(ply_err(first))?;
+        ply.settle(&r_prev, &h_prev, d.settle_max_s.max(3.0), d.settle_speed_m_s)
+            .map_err(ply_err(first))?;
+        let body_of = |pose: usize| {
+            let base = self.cfg.config.world.body;
+            let draw = |k: u64| symmetric(mix(pose_seed(pose), BODY_STREAM + k), d.body_jitter_m);
+            crate::person::Body {
+                visible: d.body_visible,
+                hand_height_m: base.hand_height_m + draw(0),
+                torso_distance_m: (base.torso_distance_m + draw(1)).max(0.05),
+            }
         };
-        let hands = grasp.hands_w(self.cfg.material.width_m, &self.h_w);
         let world = &self.cfg.config.world;
+        let sensor = |frame_seed: u64| {
+            let mut s = self.cfg.config.camera.sensor;
+            if d.flying_pixels_up_to > 0.0 {
+                s.flying_pixel_probability = d.flying_pixels_up_to * unit_interval(mix(frame_seed, FLYING_STREAM));
+            }
+            s
+        };
         let mut lines = String::new();
         for (k, &pose) in unit.poses.iter().enumerate() {
             let def = grid.deformation(pose, &rest);
-            let r_w = self.robot_grasp(&def);
+            let h_w = self.human_grasp(pose_seed(pose));
+            let r_w = robot_grasp(&h_w, &def);
             if k > 0 {
                 let steps = (d.move_time_s / 0.002).round().max(1.0) as usize;
                 for s in 1..=steps {
-                    let r_s = r_prev.lerp_slerp(&r_w, s as f64 / steps as f64);
-                    ply.step(d.move_time_s / steps as f64, &r_s, &self.h_w).map_err(ply_err(pose))?;
+                    let t = s as f64 / steps as f64;
+                    let r_s = r_prev.lerp_slerp(&r_w, t);
+                    // (H still: exactly H, so a dataset without the shared roll is unchanged.)
+                    let h_s = if h_prev == h_w { h_w } else { h_prev.lerp_slerp(&h_w, t) };
+                    ply.step(d.move_time_s / steps as f64, &r_s, &h_s).map_err(ply_err(pose))?;
                 }
                 if d.settle_max_s > 0.0 {
-                    ply.settle(&r_w, &self.h_w, d.settle_max_s, d.settle_speed_m_s)
-                        .map_err(ply_err(pose))?;
+                    ply.settle(&r_w, &h_w, d.settle_max_s, d.settle_speed_m_s).map_err(ply_err(pose))?;
                 }
             }
             r_prev = r_w;
-            let camera = r_w * self.flange_to_r_inv * self.cfg.flange_to_camera;
+            h_prev = h_w;
+            let hands = grasp.hands_w(material.width_m, &h_w);
+            let body_cfg = if d.body_jitter_m > 0.0 {
+                body_of(pose)
+            } else {
+                crate::person::Body {
+                    visible: d.body_visible,
+                    ..self.cfg.config.world.body
+                }
+            };
             for shot in 0..d.shots as usize {
                 let seed = mix(gseed, (pose * d.shots as usize + shot) as u64);
+                let camera = r_w * self.flange_to_r_inv * self.flange_to_camera(seed);
                 let floor_z = world.floor_z_m + d.floor_z_jitter_m * (2.0 * unit_interval(mix(seed, FLOOR_STREAM)) - 1.0);
                 let floor: OwnedMesh = floor_mesh(floor_z, world.floor_reflectivity);
-                let body = body_cfg.meshes(&self.h_w, hands, floor_z);
+                let body = body_cfg.meshes(&h_w, hands, floor_z);
                 let meshes = scene(&ply, &floor, &body);
                 self.renderer
-                    .render(&camera, &meshes, &self.cfg.config.camera.sensor, seed, &mut self.image)
+                    .render(&camera, &meshes, &sensor(seed), seed, &mut self.image)
                     .map_err(|source| DatasetError::Camera {
                         grasp: gname.clone(),
                         pose,

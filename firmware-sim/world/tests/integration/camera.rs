@@ -500,11 +500,59 @@ fn dark_spots_grow_with_reflectivity_and_form_blobs() {
 }
 
 #[test]
+fn flying_pixels_mix_depths_only_at_edges() {
+    // A near square (1.0 m) in front of a far wall (1.5 m): the edge pixels of the square and of
+    // the wall around it are the only ones whose neighbours jump by more than 5 cm.
+    let intr = nfov();
+    let far = wall(1.5, 5.0, Surface::MATTE);
+    let near = wall(1.0, 0.2, Surface::MATTE);
+    let (_, clean) = render(intr, &Isometry3::identity(), &[&far, &near], &SensorModel::ideal(), 3);
+    let edge = |u: u32, v: u32| {
+        let d = clean.get(u, v).unwrap();
+        [(-1i64, 0i64), (1, 0), (0, -1), (0, 1)].iter().any(|(du, dv)| {
+            let (nu, nv) = (i64::from(u) + du, i64::from(v) + dv);
+            nu >= 0
+                && nv >= 0
+                && clean
+                    .get(nu as u32, nv as u32)
+                    .is_some_and(|n| (i32::from(n) - i32::from(d)).abs() > 50)
+        })
+    };
+    let edges = pixels(&intr).filter(|&(u, v)| edge(u, v)).count();
+    assert!(edges > 100, "the scene has depth edges: {edges}");
+    for p in [0.0, 0.5, 1.0] {
+        let sensor = SensorModel {
+            flying_pixel_probability: p,
+            ..SensorModel::ideal()
+        };
+        let (_, img) = render(intr, &Isometry3::identity(), &[&far, &near], &sensor, 3);
+        let (mut mixed, mut on_edges) = (0usize, 0usize);
+        for (u, v) in pixels(&intr) {
+            let (a, b) = (clean.get(u, v).unwrap(), img.get(u, v).unwrap());
+            if a != b {
+                mixed += 1;
+                assert!(edge(u, v), "pixel ({u}, {v}) is not at an edge but read {b} for {a}");
+                assert!((1000..=1500).contains(&b), "a mixed depth lies between the two surfaces: {b}");
+            } else if edge(u, v) {
+                on_edges += 1;
+            }
+        }
+        let share = mixed as f64 / edges as f64;
+        // A draw can land within a millimetre of the pixel's own depth (about 1 in 500).
+        assert!((share - p).abs() < 0.08, "p = {p}: {mixed} of {edges} edge pixels mixed");
+        if p == 0.0 {
+            assert_eq!(img.data, clean.data, "off by default: the image is untouched");
+        }
+        assert_eq!(mixed + on_edges, edges);
+    }
+}
+
+#[test]
 fn sensor_model_validation_names_the_field() {
     SensorModel::default().validate().unwrap();
     SensorModel::ideal().validate().unwrap();
     let d = SensorModel::default();
-    let cases: [(SensorModel, &str); 9] = [
+    let cases: [(SensorModel, &str); 11] = [
         (SensorModel { min_range_m: -0.1, ..d }, "min_range_m"),
         (SensorModel { max_range_m: 0.1, ..d }, "max_range_m"),
         (SensorModel { max_range_m: 70.0, ..d }, "max_range_m"),
@@ -543,6 +591,20 @@ fn sensor_model_validation_names_the_field() {
                 ..d
             },
             "dark_spot_cell_px",
+        ),
+        (
+            SensorModel {
+                flying_pixel_probability: 1.5,
+                ..d
+            },
+            "flying_pixel_probability",
+        ),
+        (
+            SensorModel {
+                flying_pixel_min_jump_m: 0.0,
+                ..d
+            },
+            "flying_pixel_min_jump_m",
         ),
     ];
     let mut r = Renderer::new(nfov()).unwrap();

@@ -190,6 +190,124 @@ fn the_floor_height_varies_per_frame_when_asked_and_is_recorded() {
     assert_eq!(old.extra.acquisition.floor_z_jitter_m, 0.0);
 }
 
+/// The floor's slant across the image: the median depth (mm) of its pixels in the left half
+/// minus that in the right half.
+fn floor_slant_mm(path: &Path) -> f64 {
+    let img = DepthImage::read_png(path).unwrap();
+    let half = |left: bool| {
+        let mut far: Vec<u16> = (0..img.height)
+            .flat_map(|v| (0..img.width).map(move |u| (u, v)))
+            .filter(|&(u, _)| (u < img.width / 2) == left)
+            .filter_map(|(u, v)| img.get(u, v))
+            .filter(|&d| d > 1100)
+            .collect();
+        assert!(far.len() > 500, "{} shows the floor on both sides", path.display());
+        far.sort_unstable();
+        f64::from(far[far.len() / 2])
+    };
+    half(true) - half(false)
+}
+
+#[test]
+fn the_dataset_randomisations_change_frames_not_labels_and_are_recorded() {
+    let level = tempdir("roll-level");
+    dataset::generate(&tiny_with(2, 0.0), &level, RunOptions::default()).unwrap();
+    let rolled = tempdir("roll-shared");
+    let mut cfg = tiny_with(2, 0.0).config;
+    cfg.dataset.shared_roll_deg = 20.0;
+    let cfg = cfg.resolve(&common::config_dir().join("sim.toml")).unwrap();
+    dataset::generate(&cfg, &rolled, RunOptions::default()).unwrap();
+    let rows = dataset::read_labels(&level).unwrap();
+    assert_eq!(rows, dataset::read_labels(&rolled).unwrap(), "the same poses and labels");
+    // The same pose, level and rolled: the floor's slant in the image changes by the roll (the
+    // camera rolls with the pair), while two shots of one level pose differ by noise only.
+    let mut shots = 0.0f64;
+    let mut rolls = Vec::new();
+    for pair in rows.chunks(2) {
+        let slant = |dir: &Path, k: usize| floor_slant_mm(&dir.join(&pair[k].frame));
+        shots = shots.max((slant(&level, 0) - slant(&level, 1)).abs());
+        rolls.push((slant(&rolled, 0) - slant(&level, 0)).abs());
+    }
+    let mean_roll = rolls.iter().sum::<f64>() / rolls.len() as f64;
+    assert!(shots < 10.0, "two shots of a level pose: slants {shots:.1} mm apart");
+    assert!(
+        mean_roll > 50.0,
+        "rolled against level: slants {mean_roll:.1} mm apart on average: {rolls:?}"
+    );
+    let man = |dir: &Path| -> dataset::DatasetManifest { toml::from_str(&fs::read_to_string(dir.join("dataset.toml")).unwrap()).unwrap() };
+    assert_eq!(man(&level).extra.acquisition.shared_roll_deg, 0.0);
+    assert_eq!(man(&rolled).extra.acquisition.shared_roll_deg, 20.0);
+    // The mounting error moves the camera per frame: every frame changes, the labels do not.
+    let jittered = tempdir("mount-jitter");
+    let mut cfg = tiny_with(2, 0.0).config;
+    cfg.dataset.camera_offset_jitter_m = 0.01;
+    cfg.dataset.camera_angle_jitter_deg = 2.0;
+    let cfg = cfg.resolve(&common::config_dir().join("sim.toml")).unwrap();
+    dataset::generate(&cfg, &jittered, RunOptions::default()).unwrap();
+    assert_eq!(rows, dataset::read_labels(&jittered).unwrap());
+    let changed = rows
+        .iter()
+        .filter(|r| fs::read(level.join(&r.frame)).unwrap() != fs::read(jittered.join(&r.frame)).unwrap())
+        .count();
+    assert_eq!(changed, rows.len(), "every frame's mounting differs");
+    assert_eq!(man(&jittered).extra.acquisition.camera_angle_jitter_deg, 2.0);
+    // Flying pixels at a per-frame probability: frames change at the ply's edges only.
+    let flying = tempdir("flying");
+    let mut cfg = tiny_with(2, 0.0).config;
+    cfg.dataset.flying_pixels_up_to = 0.5;
+    let cfg = cfg.resolve(&common::config_dir().join("sim.toml")).unwrap();
+    dataset::generate(&cfg, &flying, RunOptions::default()).unwrap();
+    assert_eq!(rows, dataset::read_labels(&flying).unwrap());
+    let mut shares = Vec::new();
+    for r in &rows {
+        let (a, b) = (
+            DepthImage::read_png(level.join(&r.frame)).unwrap(),
+            DepthImage::read_png(flying.join(&r.frame)).unwrap(),
+        );
+        let differ = a.data.iter().zip(&b.data).filter(|(x, y)| x != y).count();
+        shares.push(differ as f64 / a.data.len() as f64);
+    }
+    assert!(shares.iter().all(|s| *s < 0.05), "only edge pixels change: {shares:?}");
+    let changed = shares.iter().filter(|s| **s > 0.0).count();
+    assert!(changed * 10 >= rows.len() * 9, "{changed} of {} frames changed", rows.len());
+    assert_eq!(man(&flying).extra.acquisition.flying_pixels_up_to, 0.5);
+    // Another person per pose, another ply width per unit: frames change, labels do not.
+    let body = tempdir("body");
+    let mut cfg = tiny_with(2, 0.0).config;
+    cfg.dataset.body_jitter_m = 0.15;
+    cfg.dataset.body_visible = true;
+    let cfg = cfg.resolve(&common::config_dir().join("sim.toml")).unwrap();
+    dataset::generate(&cfg, &body, RunOptions::default()).unwrap();
+    let still = tempdir("body-still");
+    let mut cfg = tiny_with(2, 0.0).config;
+    cfg.dataset.body_visible = true;
+    let cfg = cfg.resolve(&common::config_dir().join("sim.toml")).unwrap();
+    dataset::generate(&cfg, &still, RunOptions::default()).unwrap();
+    let width = tempdir("width");
+    let mut cfg = tiny_with(2, 0.0).config;
+    cfg.dataset.ply_width_jitter = 0.1;
+    let cfg = cfg.resolve(&common::config_dir().join("sim.toml")).unwrap();
+    dataset::generate(&cfg, &width, RunOptions::default()).unwrap();
+    for (dir, reference, what) in [(&body, &still, "body"), (&width, &level, "width")] {
+        assert_eq!(rows, dataset::read_labels(dir).unwrap(), "{what}: the same labels");
+        let changed = rows
+            .iter()
+            .filter(|r| fs::read(reference.join(&r.frame)).unwrap() != fs::read(dir.join(&r.frame)).unwrap())
+            .count();
+        assert_eq!(changed, rows.len(), "{what}: every frame differs");
+    }
+    assert_eq!(man(&body).extra.acquisition.body_jitter_m, 0.15);
+    assert_eq!(man(&width).extra.acquisition.ply_width_jitter, 0.1);
+    // Out of range: the error names the key.
+    let mut bad = tiny_with(2, 0.0).config;
+    bad.dataset.shared_roll_deg = 90.0;
+    let e = bad.resolve(&common::config_dir().join("sim.toml")).unwrap_err();
+    assert!(e.to_string().contains("dataset.shared_roll_deg"), "{e}");
+    for d in [level, rolled, jittered, flying, body, still, width] {
+        let _ = fs::remove_dir_all(d);
+    }
+}
+
 fn tempdir(name: &str) -> std::path::PathBuf {
     let d = std::env::temp_dir().join(format!("plyfollow-dataset-test-{}-{name}", std::process::id()));
     let _ = fs::remove_dir_all(&d);

@@ -173,6 +173,41 @@ fn scheduled_faults_fire_at_their_virtual_times() {
 }
 
 #[test]
+fn set_replaces_keys_of_the_file_and_names_a_bad_one() {
+    let path = common::config_dir().join("sim.toml");
+    let sets = |s: &[&str]| s.iter().map(|v| (*v).to_owned()).collect::<Vec<_>>();
+    let cfg = SimConfig::load_with(
+        &path,
+        &sets(&[
+            "sim.camera.sensor.noise_a_mm=1.0",
+            "sim.world.body={ hand_height_m = 1.2, torso_distance_m = 0.15 }",
+            "sim.dataset.shared_roll_deg = 20",
+        ]),
+    )
+    .unwrap();
+    let shipped = common::shipped();
+    assert_eq!(cfg.config.camera.sensor.noise_a_mm, 1.0);
+    assert_eq!(
+        cfg.config.camera.sensor.noise_b_mm_per_m2,
+        shipped.config.camera.sensor.noise_b_mm_per_m2
+    );
+    assert_eq!(cfg.config.world.body.hand_height_m, 1.2);
+    assert!(cfg.config.world.body.visible, "a table's missing keys take their defaults");
+    assert_eq!(cfg.config.dataset.shared_roll_deg, 20.0);
+    assert_eq!(cfg.config.ply, shipped.config.ply, "the rest of the file is the file's");
+    for (set, names) in [
+        ("sim.camera.sensor.noise_a_mm=-1", "sim.camera.sensor"),
+        ("sim.camera.sensor.noise=1.0", "noise"),
+        ("sim.seed.x=1", "sim.seed"),
+        ("sim.seed", "sim.seed"),
+        ("sim.seed=one", "not TOML"),
+    ] {
+        let e = plyfollow_io::error_report(&SimConfig::load_with(&path, &sets(&[set])).unwrap_err());
+        assert!(e.contains("sim.toml") && e.contains(names), "{set}: {e}");
+    }
+}
+
+#[test]
 fn configuration_errors_name_the_file_and_the_key() {
     let path = common::config_dir().join("sim.toml");
     let e = plyfollow_io::error_report(&SimConfig::parse("[sim.camera]\nrate_hz = 30.0\nfps = 5\n", &path).unwrap_err());

@@ -5,6 +5,7 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use plyfollow_io::estimator::Estimator;
+use plyfollow_tools::calibration;
 use plyfollow_tools::dataset::prepare;
 use plyfollow_tools::dataset::split::{self, Set};
 use plyfollow_tools::eval::{self, EvalOptions};
@@ -27,8 +28,13 @@ pub struct Args {
     /// At most this many samples per set (evenly spaced over the set).
     #[arg(long)]
     limit: Option<usize>,
-    /// Output folder for errors.png, errors.md and errors.csv; default: eval-NAME (the card's name) in
-    /// the prepared folder.
+    /// The threshold the spread calibration evaluates, x,y,z in mm and ry,rz in degrees;
+    /// default: the core's default max_spread.
+    #[arg(long, value_delimiter = ',', num_args = 5, value_name = "X,Y,Z,RY,RZ")]
+    max_spread: Option<Vec<f64>>,
+    /// Output folder for errors.png, errors.md and errors.csv (and calibration.png, .md, .csv:
+    /// the ensemble's spread against its error); default: eval-NAME (the card's name) in the
+    /// prepared folder.
     #[arg(long, value_name = "DIR")]
     out: Option<PathBuf>,
 }
@@ -75,7 +81,39 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
             .unwrap_or_default()
     );
     eval::plot(&ev, &title, &png)?;
+    let max_spread: [f64; 5] = match a.max_spread.as_deref() {
+        Some(&[x, y, z, ry, rz]) => [x, y, z, ry, rz],
+        Some(other) => anyhow::bail!("--max-spread: five values x,y,z (mm),ry,rz (deg), got {other:?}"),
+        None => {
+            let m = plyfollow_core::Params::default().max_spread.to_array();
+            [m[0] * 1000.0, m[1] * 1000.0, m[2] * 1000.0, m[3].to_degrees(), m[4].to_degrees()]
+        }
+    };
+    if let Some(bad) = max_spread.iter().find(|v| !(v.is_finite() && **v > 0.0)) {
+        anyhow::bail!("--max-spread: {bad} is not a positive number");
+    }
+    let cal = calibration::calibrate(&ev, max_spread);
+    if !cal.rows.is_empty() {
+        let cmd = calibration::markdown(&cal);
+        std::fs::write(out.join("calibration.md"), &cmd).with_context(|| format!("writing {}", out.join("calibration.md").display()))?;
+        std::fs::write(out.join("calibration.csv"), calibration::bins_csv(&cal))
+            .with_context(|| format!("writing {}", out.join("calibration.csv").display()))?;
+        calibration::plot(
+            &ev,
+            &cal,
+            &format!("{title}: ensemble spread against error"),
+            &out.join("calibration.png"),
+        )?;
+    }
     print!("{md}");
-    println!("wrote {}, errors.md and errors.csv", png.display());
+    println!(
+        "wrote {}, errors.md and errors.csv{}",
+        png.display(),
+        if cal.rows.is_empty() {
+            ""
+        } else {
+            "; calibration.png, .md and .csv"
+        }
+    );
     Ok(ExitCode::SUCCESS)
 }
