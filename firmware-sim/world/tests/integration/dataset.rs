@@ -298,6 +298,22 @@ fn the_dataset_randomisations_change_frames_not_labels_and_are_recorded() {
     }
     assert_eq!(man(&body).extra.acquisition.body_jitter_m, 0.15);
     assert_eq!(man(&width).extra.acquisition.ply_width_jitter, 0.1);
+    // docs/design.md §8 names every acquisition key the simulator writes.
+    let design = fs::read_to_string(common::config_dir().join("../docs/design.md")).unwrap();
+    let acquisition = toml::Value::try_from(&man(&width).extra.acquisition).unwrap();
+    for key in acquisition.as_table().unwrap().keys() {
+        let named = [
+            "move_time_s",
+            "settle_max_s",
+            "settle_speed_m_s",
+            "chunk_poses",
+            "body_visible",
+            "floor_z_m",
+        ]
+        .contains(&key.as_str())
+            || design.contains(&format!("`{key}`"));
+        assert!(named, "docs/design.md does not name acquisition.{key}");
+    }
     // Out of range: the error names the key.
     let mut bad = tiny_with(2, 0.0).config;
     bad.dataset.shared_roll_deg = 90.0;
