@@ -350,21 +350,26 @@ impl Record {
     /// The mean true deformation over the last `window_s` of `sim/truth`.
     pub fn mean_truth(&self, window_s: f64) -> Option<Deformation> {
         let (t1, _) = self.truth.last()?;
-        let w: Vec<_> = self.truth.iter().filter(|s| s.0 >= t1 - window_s).collect();
-        let n = w.len() as f64;
-        let sum = w.iter().fold([0.0; 5], |mut a, s| {
-            for (a, v) in a.iter_mut().zip(s.1.to_array()) {
-                *a += v;
-            }
-            a
-        });
-        Some(Deformation::from_array(sum.map(|v| v / n)))
+        mean_over(self.truth.iter().copied(), t1 - window_s, f64::INFINITY)
     }
 
     /// The last true deformation.
     pub fn last_truth(&self) -> Option<Deformation> {
         self.truth.last().map(|s| s.1)
     }
+}
+
+/// The mean of the time-stamped deformations with `from_s <= t < to_s` (`None` if there are
+/// none).
+pub fn mean_over(samples: impl Iterator<Item = (f64, Deformation)>, from_s: f64, to_s: f64) -> Option<Deformation> {
+    let (mut sum, mut n) = ([0.0; 5], 0usize);
+    for (_, d) in samples.filter(|(t, _)| *t >= from_s && *t < to_s) {
+        for (a, v) in sum.iter_mut().zip(d.to_array()) {
+            *a += v;
+        }
+        n += 1;
+    }
+    (n > 0).then(|| Deformation::from_array(sum.map(|v| v / n as f64)))
 }
 
 pub use plyfollow_io::util::free_port;

@@ -8,7 +8,7 @@
 
 use plyfollow_core::{Axis, Deformation, Law, Mode, PerAxis};
 use plyfollow_io::OperatorCommand;
-use plyfollow_sim::cell::{EstimatorChoice, Record, shipped_config};
+use plyfollow_sim::cell::{EstimatorChoice, Record, mean_over, shipped_config};
 use plyfollow_sim::demo::{Summary, summarise};
 use plyfollow_sim::virtual_cell::{NetOptions, VirtualCell, VirtualOptions};
 use plyfollow_tests::{DemoCheck, FOLLOW_DEMO_CHECKS, err_of, rest_error_words, within_rest};
@@ -311,17 +311,6 @@ fn an_hour_of_people_and_faults_keeps_every_safety_invariant_in_virtual_time() {
 }
 
 /// The mean of `values` `(t, d)` with `t` in `[from_s, to_s)`, as `[x, y, z, ry, rz]`.
-fn mean_between(values: impl Iterator<Item = (f64, Deformation)>, from_s: f64, to_s: f64) -> [f64; 5] {
-    let (mut sum, mut n) = ([0.0; 5], 0.0);
-    for (_, d) in values.filter(|(t, _)| *t >= from_s && *t < to_s) {
-        for (s, v) in sum.iter_mut().zip(d.to_array()) {
-            *s += v;
-        }
-        n += 1.0;
-    }
-    sum.map(|s| s / n)
-}
-
 /// The shipped CNN estimating, in virtual time, with `law`, through the whole of `scenario`;
 /// returns the summary, the record and the scenario's segments.
 fn run_with_cnn(scenario: &str, law: Law, material: Option<&str>) -> (Summary, Record, Vec<Segment>, Deformation, PerAxis) {
@@ -415,12 +404,12 @@ fn the_predictive_law_keeps_the_ply_close_with_the_shipped_cnn_in_virtual_time()
             }
             if is_hold && moved && material.is_none() {
                 let (from, to) = (at + duration - 0.5, at + duration);
-                let est = mean_between(r.estimates.iter().map(|e| (e.0, e.2.value)), from, to);
-                let truth = mean_between(r.truth.iter().copied(), from, to);
-                let (e_est, e_true) = (
-                    err_of(Deformation::from_array(est), reference),
-                    err_of(Deformation::from_array(truth), reference),
-                );
+                let mean = |samples: Vec<(f64, Deformation)>| {
+                    mean_over(samples.into_iter(), from, to).unwrap_or_else(|| panic!("{name}: no samples in {from:.1}–{to:.1} s"))
+                };
+                let est = mean(r.estimates.iter().map(|e| (e.0, e.2.value)).collect());
+                let truth = mean(r.truth.clone());
+                let (e_est, e_true) = (err_of(est, reference), err_of(truth, reference));
                 eprintln!(
                     "{name}, end of the hold at {to:.1} s: estimate {} · true {}",
                     rest_error_words(e_est),
