@@ -210,9 +210,8 @@ impl GraspTracker {
     }
 
     /// H's motion predicted to `now`: the newest estimate's pose extrapolated with the tracked
-    /// velocity, the
-    /// velocity faded for the age of the newest estimate and for a track younger than
-    /// [`TRACK_WARM_UP`]. `None` before the first estimate, or for a `now` before it.
+    /// velocity, the velocity faded for the age of the newest estimate and for a track younger
+    /// than [`TRACK_WARM_UP`]. `None` before the first estimate, or for a `now` before it.
     pub fn predict(&self, now: Instant) -> Option<GraspMotion> {
         let at = self.at?;
         let age = now.checked_duration_since(at)?;

@@ -422,8 +422,7 @@ impl CellSpec<'_> {
             config.core.law = law;
         }
         if let Some(m) = self.material {
-            sim_cfg.ply.material = m.to_owned();
-            sim_cfg.ply.custom_material = None;
+            sim_cfg.ply.use_material_preset(m);
         }
         sim_cfg.camera.render = self.render;
         if let Some(edit) = self.edit {

@@ -516,8 +516,7 @@ fn generate_dataset(args: DatasetArgs) -> Result<()> {
     let cfg = SimConfig::load_with(&config, &sets)?;
     let mut file = cfg.config.clone();
     if let Some(m) = material {
-        file.ply.material = m;
-        file.ply.custom_material = None;
+        file.ply.use_material_preset(&m);
     }
     if let Some(b) = body_visible {
         file.dataset.body_visible = b;

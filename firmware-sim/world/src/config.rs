@@ -121,6 +121,14 @@ pub struct PlySection {
     pub model: PlyConfig,
 }
 
+impl PlySection {
+    /// Uses the material preset `name` (a preset given this way replaces a custom material).
+    pub fn use_material_preset(&mut self, name: &str) {
+        self.material = name.to_owned();
+        self.custom_material = None;
+    }
+}
+
 impl Default for PlySection {
     fn default() -> Self {
         PlySection {

@@ -528,13 +528,20 @@ impl<'a> Worker<'a> {
         let mut ply = Ply::new(&material, grasp, &self.cfg.config.ply.model, &r_prev, &h_prev).map_err(ply_err(first))?;
         ply.settle(&r_prev, &h_prev, d.settle_max_s.max(3.0), d.settle_speed_m_s)
             .map_err(ply_err(first))?;
+        // The person of a pose: the configured one, or (with `body_jitter_m`) another build.
         let body_of = |pose: usize| {
-            let base = self.cfg.config.world.body;
+            let base = crate::person::Body {
+                visible: d.body_visible,
+                ..self.cfg.config.world.body
+            };
+            if d.body_jitter_m == 0.0 {
+                return base;
+            }
             let draw = |k: u64| symmetric(mix(pose_seed(pose), BODY_STREAM + k), d.body_jitter_m);
             crate::person::Body {
-                visible: d.body_visible,
                 hand_height_m: base.hand_height_m + draw(0),
                 torso_distance_m: (base.torso_distance_m + draw(1)).max(0.05),
+                ..base
             }
         };
         let world = &self.cfg.config.world;
@@ -566,14 +573,7 @@ impl<'a> Worker<'a> {
             r_prev = r_w;
             h_prev = h_w;
             let hands = grasp.hands_w(material.width_m, &h_w);
-            let body_cfg = if d.body_jitter_m > 0.0 {
-                body_of(pose)
-            } else {
-                crate::person::Body {
-                    visible: d.body_visible,
-                    ..self.cfg.config.world.body
-                }
-            };
+            let body_cfg = body_of(pose);
             for shot in 0..d.shots as usize {
                 let seed = mix(gseed, (pose * d.shots as usize + shot) as u64);
                 let camera = r_w * self.flange_to_r_inv * self.flange_to_camera(seed);

@@ -9,7 +9,7 @@ use std::fs;
 use std::path::Path;
 
 use plyfollow_world::camera::DepthImage;
-use plyfollow_world::config::Resolved;
+use plyfollow_world::config::{DatasetSection, Resolved};
 use plyfollow_world::dataset::grid::AxisRange;
 use plyfollow_world::dataset::{self, DatasetError, RunOptions};
 
@@ -208,15 +208,24 @@ fn floor_slant_mm(path: &Path) -> f64 {
     half(true) - half(false)
 }
 
+/// The tiny dataset (one floor height) with `edit` applied to its `[dataset]` table, generated
+/// into a fresh `tempdir(name)`.
+fn tiny_edited(name: &str, edit: impl FnOnce(&mut DatasetSection)) -> std::path::PathBuf {
+    let dir = tempdir(name);
+    let mut cfg = tiny_with(2, 0.0).config;
+    edit(&mut cfg.dataset);
+    let cfg = cfg.resolve(&common::config_dir().join("sim.toml")).unwrap();
+    dataset::generate(&cfg, &dir, RunOptions::default()).unwrap();
+    dir
+}
+
 #[test]
 fn the_dataset_randomisations_change_frames_not_labels_and_are_recorded() {
     let level = tempdir("roll-level");
     dataset::generate(&tiny_with(2, 0.0), &level, RunOptions::default()).unwrap();
-    let rolled = tempdir("roll-shared");
-    let mut cfg = tiny_with(2, 0.0).config;
-    cfg.dataset.shared_roll_deg = 20.0;
-    let cfg = cfg.resolve(&common::config_dir().join("sim.toml")).unwrap();
-    dataset::generate(&cfg, &rolled, RunOptions::default()).unwrap();
+    let rolled = tiny_edited("roll-shared", |d| {
+        d.shared_roll_deg = 20.0;
+    });
     let rows = dataset::read_labels(&level).unwrap();
     assert_eq!(rows, dataset::read_labels(&rolled).unwrap(), "the same poses and labels");
     // The same pose, level and rolled: the floor's slant in the image changes by the roll (the
@@ -238,12 +247,10 @@ fn the_dataset_randomisations_change_frames_not_labels_and_are_recorded() {
     assert_eq!(man(&level).extra.acquisition.shared_roll_deg, 0.0);
     assert_eq!(man(&rolled).extra.acquisition.shared_roll_deg, 20.0);
     // The mounting error moves the camera per frame: every frame changes, the labels do not.
-    let jittered = tempdir("mount-jitter");
-    let mut cfg = tiny_with(2, 0.0).config;
-    cfg.dataset.camera_offset_jitter_m = 0.01;
-    cfg.dataset.camera_angle_jitter_deg = 2.0;
-    let cfg = cfg.resolve(&common::config_dir().join("sim.toml")).unwrap();
-    dataset::generate(&cfg, &jittered, RunOptions::default()).unwrap();
+    let jittered = tiny_edited("mount-jitter", |d| {
+        d.camera_offset_jitter_m = 0.01;
+        d.camera_angle_jitter_deg = 2.0;
+    });
     assert_eq!(rows, dataset::read_labels(&jittered).unwrap());
     let changed = rows
         .iter()
@@ -252,11 +259,9 @@ fn the_dataset_randomisations_change_frames_not_labels_and_are_recorded() {
     assert_eq!(changed, rows.len(), "every frame's mounting differs");
     assert_eq!(man(&jittered).extra.acquisition.camera_angle_jitter_deg, 2.0);
     // Flying pixels at a per-frame probability: frames change at the ply's edges only.
-    let flying = tempdir("flying");
-    let mut cfg = tiny_with(2, 0.0).config;
-    cfg.dataset.flying_pixels_up_to = 0.5;
-    let cfg = cfg.resolve(&common::config_dir().join("sim.toml")).unwrap();
-    dataset::generate(&cfg, &flying, RunOptions::default()).unwrap();
+    let flying = tiny_edited("flying", |d| {
+        d.flying_pixels_up_to = 0.5;
+    });
     assert_eq!(rows, dataset::read_labels(&flying).unwrap());
     let mut shares = Vec::new();
     for r in &rows {
@@ -272,22 +277,16 @@ fn the_dataset_randomisations_change_frames_not_labels_and_are_recorded() {
     assert!(changed * 10 >= rows.len() * 9, "{changed} of {} frames changed", rows.len());
     assert_eq!(man(&flying).extra.acquisition.flying_pixels_up_to, 0.5);
     // Another person per pose, another ply width per unit: frames change, labels do not.
-    let body = tempdir("body");
-    let mut cfg = tiny_with(2, 0.0).config;
-    cfg.dataset.body_jitter_m = 0.15;
-    cfg.dataset.body_visible = true;
-    let cfg = cfg.resolve(&common::config_dir().join("sim.toml")).unwrap();
-    dataset::generate(&cfg, &body, RunOptions::default()).unwrap();
-    let still = tempdir("body-still");
-    let mut cfg = tiny_with(2, 0.0).config;
-    cfg.dataset.body_visible = true;
-    let cfg = cfg.resolve(&common::config_dir().join("sim.toml")).unwrap();
-    dataset::generate(&cfg, &still, RunOptions::default()).unwrap();
-    let width = tempdir("width");
-    let mut cfg = tiny_with(2, 0.0).config;
-    cfg.dataset.ply_width_jitter = 0.1;
-    let cfg = cfg.resolve(&common::config_dir().join("sim.toml")).unwrap();
-    dataset::generate(&cfg, &width, RunOptions::default()).unwrap();
+    let body = tiny_edited("body", |d| {
+        d.body_jitter_m = 0.15;
+        d.body_visible = true;
+    });
+    let still = tiny_edited("body-still", |d| {
+        d.body_visible = true;
+    });
+    let width = tiny_edited("width", |d| {
+        d.ply_width_jitter = 0.1;
+    });
     for (dir, reference, what) in [(&body, &still, "body"), (&width, &level, "width")] {
         assert_eq!(rows, dataset::read_labels(dir).unwrap(), "{what}: the same labels");
         let changed = rows
