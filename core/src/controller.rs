@@ -13,6 +13,7 @@
 use crate::deform::{Axis, Deformation, PerAxis, PoseVec};
 use crate::filter::ErrorFilter;
 use crate::history::PoseHistory;
+use crate::kinematics::{KinematicLimit, Kinematics};
 use crate::limits::{Twist, limit_acceleration, limit_speed};
 use crate::params::{Law, ParamError, Params};
 use crate::predict::{GraspTracker, OscillationGuard};
@@ -66,6 +67,10 @@ pub struct RobotState {
     /// not, the command is held at zero (no fault): when execution resumes, the command ramps up
     /// from rest, as the robot does, instead of continuing from a twist the robot never had.
     pub executing: bool,
+    /// The joint angles, radians, base to wrist 3 (UR's registers 270–275 with the revolution
+    /// counters 320–325); needed when `kinematics.model` is set.
+    #[serde(default)]
+    pub joints: Option<[f64; 6]>,
 }
 
 /// UR's safety mode (Modbus register 266), numbered as UR's client library numbers it
@@ -233,6 +238,10 @@ pub enum FaultCause {
     NonFiniteCommand,
     /// The follower program does not take the commands written to it.
     FollowerStalled,
+    /// With `kinematics.model` set: the robot state has no joint angles, or they are not
+    /// finite, or their forward kinematics is off the reported pose (a wrong model, a wrong
+    /// decoding, or joints and pose from different instants).
+    JointStateInvalid,
 }
 
 impl FaultCause {
@@ -249,6 +258,7 @@ impl FaultCause {
             FaultCause::OperatorStop => 8,
             FaultCause::NonFiniteCommand => 9,
             FaultCause::FollowerStalled => 15,
+            FaultCause::JointStateInvalid => 16,
             FaultCause::EstimateOutsideEnvelope(a) => 10 + a as u16,
             // 20 + UR's number (23 … 33); a number UR does not list: 39.
             FaultCause::SafetyStop(m) => match m {
@@ -274,6 +284,9 @@ impl fmt::Display for FaultCause {
             FaultCause::OperatorStop => f.write_str("operator stop"),
             FaultCause::NonFiniteCommand => f.write_str("computed command was not finite"),
             FaultCause::FollowerStalled => f.write_str("the follower program does not take the commands"),
+            FaultCause::JointStateInvalid => {
+                f.write_str("joint state missing, NaN or off the reported pose (forward kinematics of kinematics.model)")
+            }
         }
     }
 }
@@ -317,6 +330,9 @@ pub enum StatusCode {
     /// Following, the TCP's approach to a workspace boundary was slowed or stopped (motion
     /// along it and away from it goes on).
     AtBoundary(Boundary),
+    /// Following, slowed near a singularity, a joint limit or a joint speed limit (motion away
+    /// from them goes on).
+    Kinematic(KinematicLimit),
     /// Disabled.
     Disabled,
     /// Holding, and why.
@@ -335,6 +351,7 @@ impl fmt::Display for StatusCode {
             StatusCode::SpeedLimited => f.write_str("following: scaled down to the speed limits"),
             StatusCode::AccelerationLimited => f.write_str("following: limited by the acceleration limits"),
             StatusCode::AtBoundary(b) => write!(f, "following: stopping at {b}"),
+            StatusCode::Kinematic(k) => write!(f, "following: slowed {k}"),
             StatusCode::Disabled => f.write_str("disabled"),
             StatusCode::Holding(HoldReason::NoEstimate) => f.write_str("holding: no usable estimate yet"),
             StatusCode::Holding(HoldReason::StaleEstimate) => f.write_str("holding: the newest estimate is too old"),
@@ -346,7 +363,8 @@ impl fmt::Display for StatusCode {
 
 impl StatusCode {
     /// Stable numeric code: 0–3 following, 10 disabled, 20–29 holding, 30–49 following at a
-    /// workspace boundary (30 + [`Boundary::index`]), 100+ fault.
+    /// workspace boundary (30 + [`Boundary::index`]), 50–79 following, slowed by the kinematic
+    /// checks (50 + [`KinematicLimit::index`]), 100+ fault.
     pub const fn code(self) -> u16 {
         match self {
             StatusCode::Following => 0,
@@ -354,6 +372,7 @@ impl StatusCode {
             StatusCode::SpeedLimited => 2,
             StatusCode::AccelerationLimited => 3,
             StatusCode::AtBoundary(b) => 30 + b.index(),
+            StatusCode::Kinematic(k) => 50 + k.index(),
             StatusCode::Disabled => 10,
             StatusCode::Holding(HoldReason::NoEstimate) => 20,
             StatusCode::Holding(HoldReason::StaleEstimate) => 21,
@@ -376,6 +395,8 @@ pub struct ActiveLimits {
     pub immediate_stop: bool,
     /// The workspace boundary that bounded the TCP's approach, if one did.
     pub boundary: Option<Boundary>,
+    /// What the kinematic checks slowed the command for, if they did.
+    pub kinematic: Option<KinematicLimit>,
 }
 
 /// The result of one tick.
@@ -398,6 +419,9 @@ pub struct TickOutput {
     /// band and fade, before the limits; zero for the proportional law and whenever not
     /// following.
     pub feedforward: PerAxis,
+    /// The Jacobian's condition number at the reported joints (with `kinematics.model` set and
+    /// a twist being computed).
+    pub condition: Option<f64>,
 }
 
 /// Why an input was not used.
@@ -562,6 +586,12 @@ pub struct Controller {
     history: PoseHistory,
     /// Bounds the command where the TCP may not go.
     workspace: Workspace,
+    /// Slows the command near singularities, joint limits and joint speed limits (with a model).
+    kinematics: Option<Kinematics>,
+    /// The newest plausible joint state.
+    joints: Option<[f64; 6]>,
+    /// The newest joint state was missing or implausible (with a model).
+    joints_invalid: bool,
     robot: Option<RobotFlags>,
     robot_pose: Option<Isometry3<f64>>,
     robot_invalid: bool,
@@ -600,6 +630,9 @@ impl Controller {
                 params.limits.linear_acceleration,
                 params.control_period_us.as_secs_f64(),
             ),
+            kinematics: Kinematics::new(&params.kinematics, &params.limits, params.control_period_us.as_secs_f64()),
+            joints: None,
+            joints_invalid: false,
             robot: None,
             robot_pose: None,
             robot_invalid: false,
@@ -702,6 +735,8 @@ impl Controller {
             Some(FaultCause::FollowerStalled)
         } else if self.robot_invalid {
             Some(FaultCause::RobotStateInvalid)
+        } else if self.joints_invalid {
+            Some(FaultCause::JointStateInvalid)
         } else if now
             .checked_duration_since(r.measured)
             .is_none_or(|age| age > self.params.watchdog.robot_state_timeout_us)
@@ -749,6 +784,7 @@ impl Controller {
             | FaultCause::SafetyStop(_)
             | FaultCause::RobotStateInvalid
             | FaultCause::FollowerStalled
+            | FaultCause::JointStateInvalid
             | FaultCause::RobotStateTimeout => self.robot_cause(now).is_some(),
             FaultCause::EstimateNonFinite | FaultCause::EstimateOutsideEnvelope(_) => self.estimate_problem.is_some(),
             FaultCause::EstimateTimeout => self.estimate_age(now).is_none_or(|age| age > self.params.watchdog.fault_after_us),
@@ -843,6 +879,12 @@ impl Controller {
             self.history.push(s.measured, pose);
         } else {
             reject(self, Rejection::NonFinite);
+        }
+        if let Some(k) = &self.kinematics {
+            // With an implausible pose there is nothing to compare the joints with: that pose's
+            // own fault is the one reported.
+            self.joints_invalid = pose_ok && !s.joints.is_some_and(|q| k.plausible(&q, &pose));
+            self.joints = if self.joints_invalid { None } else { s.joints };
         }
         if self.active()
             && let Some(cause) = self.robot_cause(now).filter(|c| *c != FaultCause::RobotStateTimeout)
@@ -1019,6 +1061,7 @@ impl Controller {
         }
 
         let mut limits = ActiveLimits::default();
+        let mut condition = None;
         let deformation = self.current_deformation();
         let mut feedforward = PerAxis::default();
         let desired = match (self.state, self.law_input(now, deformation)) {
@@ -1036,6 +1079,15 @@ impl Controller {
             Twist::ZERO
         } else {
             let (capped, speed) = limit_speed(&desired, &self.params.limits);
+            let capped = match (&self.kinematics, &self.joints) {
+                (Some(k), Some(q)) => {
+                    let s = k.scale(q, &capped);
+                    limits.kinematic = s.limit;
+                    condition = Some(s.condition);
+                    s.twist
+                }
+                _ => capped,
+            };
             let (out, accel) = match self.tcp(now) {
                 Some(tcp) => {
                     let g = self.workspace.govern(&tcp, &self.command, &capped, dt_s, &self.params.limits);
@@ -1062,6 +1114,7 @@ impl Controller {
             State::Disabled => StatusCode::Disabled,
             State::Holding => StatusCode::Holding(self.hold_reason(now).unwrap_or(HoldReason::StaleEstimate)),
             State::Following if let Some(b) = limits.boundary => StatusCode::AtBoundary(b),
+            State::Following if let Some(k) = limits.kinematic => StatusCode::Kinematic(k),
             State::Following if limits.acceleration => StatusCode::AccelerationLimited,
             State::Following if limits.speed => StatusCode::SpeedLimited,
             State::Following if limits.dead_band == 0b1_1111 => StatusCode::DeadBand,
@@ -1075,6 +1128,7 @@ impl Controller {
             estimate_age: self.estimate_age(now),
             deformation,
             feedforward,
+            condition,
         }
     }
 }

@@ -13,7 +13,7 @@
 //! let mut c = Controller::new(Params::default()).unwrap();
 //! let t0 = Instant::from_millis(1_000);
 //! let robot = RobotState { measured: t0, flange: PoseVec::IDENTITY, running: true, protective_stop: false, emergency_stop: false,
-//!     safety_mode: SafetyMode::Normal, follower_taking: true, executing: true };
+//!     safety_mode: SafetyMode::Normal, follower_taking: true, executing: true, joints: None };
 //! c.handle_robot_state(t0, robot);
 //! c.handle_estimate(t0, Estimate { captured: t0, value: Deformation::new(0.0, 0.70, 0.0, 0.0, 0.0), spread: PerAxis::default() });
 //! c.handle_operator(t0, Operator::Enable);
@@ -28,6 +28,7 @@ pub mod controller;
 pub mod deform;
 pub mod filter;
 pub mod history;
+pub mod kinematics;
 pub mod limits;
 pub mod params;
 pub mod predict;
@@ -40,6 +41,7 @@ pub use controller::{
     Stats, StatusCode, TickOutput,
 };
 pub use deform::{Axis, Deformation, PerAxis, PoseVec};
+pub use kinematics::{KinematicLimit, KinematicParams, RobotModel, Singularity};
 pub use limits::Twist;
 pub use params::{
     Envelope, FilterKind, FilterParams, Law, LimitParams, LinAng, MAX_ANGULAR_SPEED, MAX_LINEAR_SPEED, ParamError, Params,

@@ -56,7 +56,7 @@ impl Twist {
         self.to_array().iter().all(|v| v.is_finite())
     }
 
-    fn scaled(&self, s: f64) -> Twist {
+    pub(crate) fn scaled(&self, s: f64) -> Twist {
         Twist {
             linear: self.linear.map(|v| v * s),
             angular: self.angular.map(|v| v * s),

@@ -1,6 +1,7 @@
 //! The core's parameters: one struct, serde for TOML at the edges, and [`Params::validate`].
 
 use crate::deform::{Axis, Deformation, PerAxis, PoseVec};
+use crate::kinematics::KinematicParams;
 use crate::time::Duration;
 use crate::workspace::WorkspaceParams;
 use core::fmt;
@@ -240,6 +241,8 @@ pub struct Params {
     pub flange_to_r: PoseVec,
     /// Where the TCP may go (default: everywhere).
     pub workspace: WorkspaceParams,
+    /// The arm's kinematics: singularities, joint limits, joint speeds.
+    pub kinematics: KinematicParams,
 }
 
 impl Default for Params {
@@ -259,6 +262,7 @@ impl Default for Params {
             latency_compensation: true,
             flange_to_r: PoseVec::IDENTITY,
             workspace: WorkspaceParams::default(),
+            kinematics: KinematicParams::default(),
         }
     }
 }
@@ -421,6 +425,7 @@ impl Params {
             return err("flange_to_r", "must be finite");
         }
         self.workspace.validate()?;
+        self.kinematics.validate()?;
         let pr = &self.predictive;
         positive("predictive.acceleration_sigma.linear", pr.acceleration_sigma.linear)?;
         positive("predictive.acceleration_sigma.angular", pr.acceleration_sigma.angular)?;

@@ -430,6 +430,21 @@ impl CellSpec<'_> {
         }
         let loaded = config.check(path)?;
         let sim = sim_cfg.resolve(path)?;
+        // The core checks the joints the emulated arm reports against its own model's
+        // kinematics: two models would fault every state (116), so say so here.
+        if let Some(model) = loaded.config.core.kinematics.model
+            && model != sim.config.robot.model
+        {
+            return Err(plyfollow_world::config::ConfigError::Invalid {
+                path: path.to_owned(),
+                key: "sim.robot.model".to_owned(),
+                problem: format!(
+                    "the emulated arm is a {} but core.kinematics.model is {model}: set both to the same model",
+                    sim.config.robot.model
+                ),
+            }
+            .into());
+        }
         let scenario = Scenario::load(&sim.scenarios_dir, &sim.config.scenario)?;
         Ok(Prepared {
             scenario_s: scenario.duration_s(),

@@ -30,6 +30,7 @@ fn robot(at: Instant) -> RobotState {
         safety_mode: plyfollow_core::SafetyMode::Normal,
         follower_taking: true,
         executing: true,
+        joints: None,
     }
 }
 

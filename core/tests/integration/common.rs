@@ -3,6 +3,7 @@
 #![allow(dead_code, clippy::unwrap_used)]
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use plyfollow_core::kinematics::Dh;
 use plyfollow_core::{Controller, Deformation, Estimate, Instant, Operator, PerAxis, PoseVec, RobotState, TickOutput, Twist};
 
 /// xorshift64*: seeded, deterministic, good enough for test noise.
@@ -31,6 +32,7 @@ pub fn robot_state(measured: Instant, flange: &Isometry3<f64>) -> RobotState {
         safety_mode: plyfollow_core::SafetyMode::Normal,
         follower_taking: true,
         executing: true,
+        joints: None,
     }
 }
 
@@ -76,6 +78,9 @@ pub struct World {
     /// (capture instant, true deformation at capture), awaiting delivery.
     pending: std::collections::VecDeque<(Instant, Deformation)>,
     next_frame: Instant,
+    /// An arm with these kinematics and joints moves the flange instead of a free body: the
+    /// twist is executed through `q̇ = J⁻¹ ξ`, and the robot state carries the joints.
+    pub arm: Option<(Dh, [f64; 6])>,
 }
 
 pub struct Sample {
@@ -106,6 +111,24 @@ impl World {
             rng: Rng(0x9E37_79B9_7F4A_7C15),
             pending: Default::default(),
             next_frame: Instant::from_secs(10),
+            arm: None,
+        }
+    }
+
+    /// A world whose flange is moved by an arm with kinematics `dh`, starting at joints `q0`.
+    pub fn with_arm(ctl: Controller, dh: Dh, q0: [f64; 6]) -> Self {
+        let mut w = World::new(ctl);
+        w.flange = dh.forward(&q0);
+        w.h0 = w.flange * w.f2r * w.ctl.reference().to_pose();
+        w.arm = Some((dh, q0));
+        w
+    }
+
+    /// The robot state the controller sees now.
+    pub fn state(&self) -> RobotState {
+        RobotState {
+            joints: self.arm.map(|(_, q)| q),
+            ..robot_state(self.now, &self.flange)
         }
     }
 
@@ -142,7 +165,7 @@ impl World {
                 self.pending.pop_front();
                 self.ctl.handle_estimate(self.now, estimate(captured, d));
             }
-            self.ctl.handle_robot_state(self.now, robot_state(self.now, &self.flange));
+            self.ctl.handle_robot_state(self.now, self.state());
             let out = self.ctl.handle_tick(self.now);
             while self.ctl.poll_event().is_some() {}
             trace.push(Sample {
@@ -160,6 +183,18 @@ impl World {
 
     /// The robot executes the twist exactly (the flange moves, base-frame angular velocity).
     pub fn integrate(&mut self, tw: &Twist, dt: f64) {
+        if let Some((dh, q)) = &mut self.arm {
+            // Through the joints: an arm at a singularity cannot make every twist, and one
+            // driven through it swings its joints, as a real one would.
+            let xi = nalgebra::Vector6::from(tw.to_array());
+            if let Some(qd) = dh.jacobian(q).lu().solve(&xi) {
+                for (qi, v) in q.iter_mut().zip(qd.iter()) {
+                    *qi += v * dt;
+                }
+            }
+            self.flange = dh.forward(q);
+            return;
+        }
         let v = Vector3::from(tw.linear) * dt;
         let w = Vector3::from(tw.angular) * dt;
         self.flange = Isometry3::from_parts(
@@ -169,7 +204,7 @@ impl World {
     }
 
     pub fn enable(&mut self) {
-        self.ctl.handle_robot_state(self.now, robot_state(self.now, &self.flange));
+        self.ctl.handle_robot_state(self.now, self.state());
         self.ctl.handle_operator(self.now, Operator::Enable);
     }
 }

@@ -6,6 +6,7 @@
 
 mod closed_loop;
 mod common;
+mod kinematics;
 mod preprocess;
 mod properties;
 mod supervisor;

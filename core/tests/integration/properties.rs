@@ -3,10 +3,12 @@
 //! commands) and arbitrary valid limits, every tick's command is finite, within every speed
 //! limit, changes no faster than the acceleration limits allow, decays to exactly zero in
 //! Disabled and Fault, and is at rest within `hold_after + stop time (+ one tick)` of the last
-//! fresh estimate. And the same inputs give bit-identical outputs.
+//! fresh estimate. And the same inputs give bit-identical outputs. Half the runs have a random
+//! workspace, half an arm model whose kinematic checks slow the command (the robot states then
+//! carry joints whose forward kinematics is the pose, now and then joints off the pose).
 #![allow(clippy::unwrap_used)]
 
-use plyfollow_core::{Aabb, KeepOut, WorkspaceParams};
+use plyfollow_core::{Aabb, KeepOut, KinematicParams, RobotModel, WorkspaceParams};
 use plyfollow_core::{
     Controller, Deformation, Duration, Estimate, Event, FaultCause, FilterKind, HoldReason, Instant, Law, LinAng, Mode, Operator, Params,
     PerAxis, PoseVec, PredictiveParams, RobotState, StatusCode, TickOutput, Twist,
@@ -43,6 +45,10 @@ enum Input {
         /// The follower takes the blocks.
         follower_taking: bool,
         executing: bool,
+        /// Joint angles; with an arm model, the pose is their forward kinematics unless
+        /// `off_pose`.
+        joints: [f64; 6],
+        off_pose: bool,
     },
     Operator(Operator),
     /// The previous estimate and robot state handed in again, stamps and all.
@@ -108,17 +114,22 @@ fn input() -> impl Strategy<Value = Input> {
         prop_oneof![200 => Just(1u16), 20 => Just(2u16), 1 => 0u16..=20, 1 => Just(5u16)],
         proptest::bool::weighted(0.99),
         proptest::bool::weighted(0.97),
+        (proptest::array::uniform6(-3.2..3.2f64), proptest::bool::weighted(0.01)),
     )
         .prop_map(
-            |(age_us, pose, running, protective_stop, emergency_stop, safety_mode, follower_taking, executing)| Input::Robot {
-                age_us,
-                pose,
-                running,
-                protective_stop,
-                emergency_stop,
-                safety_mode,
-                follower_taking,
-                executing,
+            |(age_us, pose, running, protective_stop, emergency_stop, safety_mode, follower_taking, executing, (joints, off_pose))| {
+                Input::Robot {
+                    age_us,
+                    pose,
+                    running,
+                    protective_stop,
+                    emergency_stop,
+                    safety_mode,
+                    follower_taking,
+                    executing,
+                    joints,
+                    off_pose,
+                }
             },
         );
     prop_oneof![
@@ -188,8 +199,34 @@ fn workspace() -> impl Strategy<Value = WorkspaceParams> {
     prop_oneof![Just(WorkspaceParams::default()), bounded]
 }
 
+/// Half the time no arm model; else any model with thresholds and joint ranges anywhere valid.
+fn kinematics() -> impl Strategy<Value = KinematicParams> {
+    let checked = (
+        proptest::sample::select(RobotModel::ALL.to_vec()),
+        (1.0..30.0f64, 1.0..40.0f64),
+        (0.5..3.2f64, 0.5..3.2f64),
+        (0.0..0.2f64, 0.05..0.4f64),
+        0.1..1.0f64,
+    )
+        .prop_map(|(model, (slow, span), (lo, hi), (margin, band), share)| KinematicParams {
+            model: Some(model),
+            slow_condition: slow,
+            stop_condition: slow + span,
+            joint_min_rad: [-lo; 6],
+            joint_max_rad: [hi; 6],
+            joint_margin_rad: margin,
+            joint_slow_rad: margin + band,
+            joint_speed_share: share,
+            ..KinematicParams::default()
+        })
+        .prop_filter("the joint range must be wider than twice the slow band", |k| {
+            k.joint_max_rad[0] - k.joint_min_rad[0] > 2.0 * k.joint_slow_rad
+        });
+    prop_oneof![Just(KinematicParams::default()), checked]
+}
+
 /// Valid parameters for `law` with arbitrary limits, gains, filters, watchdogs, offsets,
-/// predictive tuning and workspaces.
+/// predictive tuning, workspaces and kinematic checks.
 fn params(law: Law) -> impl Strategy<Value = Params> {
     let limits = (
         0.02..1.0f64,
@@ -203,7 +240,7 @@ fn params(law: Law) -> impl Strategy<Value = Params> {
     let watchdog = (20_000..400_000u64, 0..1_000_000u64, 10_000..200_000u64);
     let offset = (proptest::array::uniform3(-0.2..0.2f64), proptest::array::uniform3(-3.2..3.2f64));
     (
-        (limits, workspace()),
+        (limits, workspace(), kinematics()),
         filter,
         0.5..30.0f64,
         watchdog,
@@ -214,11 +251,12 @@ fn params(law: Law) -> impl Strategy<Value = Params> {
         predictive(),
     )
         .prop_map(
-            move |((l, workspace), kind, cutoff_hz, (hold, extra, robot), compensate, (t, rv), gain, band, pr)| {
+            move |((l, workspace, kinematics), kind, cutoff_hz, (hold, extra, robot), compensate, (t, rv), gain, band, pr)| {
                 let mut p = Params {
                     law,
                     predictive: pr,
                     workspace,
+                    kinematics,
                     ..Params::default()
                 };
                 p.predictive.fade_after_us.micros = pr.fade_after_us.micros.min(hold);
@@ -269,6 +307,8 @@ struct Coverage {
     feedforward_ticks: usize,
     /// Ticks a workspace boundary bounded.
     boundary_ticks: usize,
+    /// Ticks the kinematic checks slowed.
+    kinematic_ticks: usize,
 }
 
 fn offset(now: Instant, age_us: i64) -> Instant {
@@ -341,19 +381,27 @@ fn check(p: &Params, inputs: &[Input]) -> Result<(Vec<TickOutput>, Vec<Event>, C
                 safety_mode,
                 follower_taking,
                 executing,
+                joints,
+                off_pose,
             } => {
+                let generated = PoseVec {
+                    translation: [pose[0], pose[1], pose[2]],
+                    rotation_vector: [pose[3], pose[4], pose[5]],
+                };
+                let flange = match p.kinematics.model {
+                    Some(m) if !*off_pose => PoseVec::from_isometry(&m.dh().forward(joints)),
+                    _ => generated,
+                };
                 let s = RobotState {
                     measured: offset(now, *age_us),
-                    flange: PoseVec {
-                        translation: [pose[0], pose[1], pose[2]],
-                        rotation_vector: [pose[3], pose[4], pose[5]],
-                    },
+                    flange,
                     running: *running,
                     protective_stop: *protective_stop,
                     emergency_stop: *emergency_stop,
                     safety_mode: plyfollow_core::SafetyMode::from_code(*safety_mode),
                     follower_taking: *follower_taking,
                     executing: *executing,
+                    joints: Some(*joints),
                 };
                 last_robot = Some(s);
                 feed_robot(&mut c, &mut robot, now, s);
@@ -495,6 +543,7 @@ fn check(p: &Params, inputs: &[Input]) -> Result<(Vec<TickOutput>, Vec<Event>, C
         cov.speed_limited += usize::from(out.limits.speed);
         cov.accel_limited += usize::from(out.limits.acceleration);
         cov.boundary_ticks += usize::from(out.limits.boundary.is_some());
+        cov.kinematic_ticks += usize::from(out.limits.kinematic.is_some());
         prev_cmd = cmd;
         prev_tick = Some(now);
         outs.push(out);
@@ -518,6 +567,8 @@ fn moving_then_silent(law: Law) -> impl Strategy<Value = (Params, Vec<Input>)> {
         // No workspace: it could bound every direction this one robot pose wants to move in, and
         // the robot must move before the camera goes silent (the governor only ever slows it).
         p.workspace = WorkspaceParams::default();
+        // No kinematic checks either: they might stop the arm at this pose for good.
+        p.kinematics = KinematicParams::default();
         // A healthy cell: robot states and estimates arrive well within their watchdogs.
         let w = &mut p.watchdog;
         w.robot_state_timeout_us.micros = w.robot_state_timeout_us.micros.max(2 * MAX_TICK_GAP_US);
@@ -535,6 +586,8 @@ fn moving_then_silent(law: Law) -> impl Strategy<Value = (Params, Vec<Input>)> {
             safety_mode: 1,
             follower_taking: true,
             executing: true,
+            joints: [0.0; 6],
+            off_pose: false,
         };
         let mut v = vec![robot.clone(), Input::Operator(Operator::Enable)];
         let mut silent_for = 0;
@@ -594,6 +647,7 @@ macro_rules! properties {
                     let dbits = |t: &TickOutput| t.deformation.map(|d| d.to_array().map(f64::to_bits));
                     prop_assert_eq!(dbits(x), dbits(y));
                     prop_assert_eq!(x.feedforward.to_array().map(f64::to_bits), y.feedforward.to_array().map(f64::to_bits));
+                    prop_assert_eq!(x.condition.map(f64::to_bits), y.condition.map(f64::to_bits));
                 }
                 prop_assert_eq!(format!("{ea:?}"), format!("{eb:?}"));
             }
@@ -635,6 +689,7 @@ fn exercised(law: Law, strategy: impl Strategy<Value = (Params, Vec<Input>)>) ->
         total.stale_stops += c.stale_stops;
         total.feedforward_ticks += c.feedforward_ticks;
         total.boundary_ticks += c.boundary_ticks;
+        total.kinematic_ticks += c.kinematic_ticks;
     }
     total
 }
@@ -664,6 +719,7 @@ fn check_coverage(total: &Coverage) {
     assert!(total.moving_ticks * 20 > total.ticks, "too few moving ticks: {total:?}");
     assert!(total.speed_limited > 100 && total.accel_limited > 100, "{total:?}");
     assert!(total.boundary_ticks > 100, "workspace boundaries rarely bound: {total:?}");
+    assert!(total.kinematic_ticks > 100, "the kinematic checks rarely slow: {total:?}");
     assert!(
         total.faults > 100 && total.immediate_stops > 5 && total.stale_stops > 5,
         "{total:?}"

@@ -30,6 +30,7 @@ pub fn robot_state_input(msg: &RobotStateMsg, now_wall_us: u64, now: Instant) ->
         // (A follower watchdog stop is not counted: the guard's reference is still the last
         // written twist, which the core's continuing command is within reach of.)
         executing: !msg.guard.stopping,
+        joints: Some(msg.joints),
     })
 }
 

@@ -204,6 +204,7 @@ impl LoopPorts {
                 .estimate_age
                 .filter(|a| *a != plyfollow_core::Duration::MAX)
                 .map(|a| a.micros as f64 / 1e3),
+            condition_number: out.condition.filter(|c| c.is_finite()),
             command: out.command.to_array(),
             period: w.stats,
             estimate_rate_hz: rate(w.estimates),

@@ -145,7 +145,8 @@ pub struct ControlStatus {
     /// The status in words.
     pub status: String,
     /// Limits active on the last tick: `speed`, `acceleration`, `dead_band` (bit mask x..rz),
-    /// `immediate_stop`, `boundary` (the workspace boundary that bounded the TCP, or null).
+    /// `immediate_stop`, `boundary` (the workspace boundary that bounded the TCP, or null),
+    /// `kinematic` (what the kinematic checks slowed the command for, or null).
     pub limits: plyfollow_core::ActiveLimits,
     /// The latched fault in words, if any.
     pub fault: Option<String>,
@@ -160,6 +161,9 @@ pub struct ControlStatus {
     pub feedforward: PerAxis,
     /// Age of the estimate acted on, ms (capture to tick).
     pub estimate_age_ms: Option<f64>,
+    /// The Jacobian's condition number at the reported joints on the last tick (with
+    /// `core.kinematics.model` set).
+    pub condition_number: Option<f64>,
     /// The last command, base frame `[vx, vy, vz, wx, wy, wz]`.
     pub command: [f64; 6],
     /// Loop timing over the last status period.

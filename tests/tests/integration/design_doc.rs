@@ -11,7 +11,8 @@ use std::path::PathBuf;
 
 use plyfollow_core::workspace::MAX_KEEP_OUT;
 use plyfollow_core::{
-    ActiveLimits, Axis, Boundary, Deformation, DynamicMask, FaultCause, HoldReason, Mode, PerAxis, SafetyMode, StatusCode,
+    ActiveLimits, Axis, Boundary, Deformation, DynamicMask, FaultCause, HoldReason, KinematicLimit, Mode, PerAxis, SafetyMode, Singularity,
+    StatusCode,
 };
 use plyfollow_io::msg::control::SessionId;
 use plyfollow_io::msg::depth::{HEADER_LEN, MAGIC};
@@ -267,6 +268,7 @@ fn every_status() -> Vec<StatusCode> {
         FaultCause::OperatorStop,
         FaultCause::NonFiniteCommand,
         FaultCause::FollowerStalled,
+        FaultCause::JointStateInvalid,
     ];
     causes.extend(Axis::ALL.map(FaultCause::EstimateOutsideEnvelope));
     causes.extend(
@@ -290,6 +292,11 @@ fn every_status() -> Vec<StatusCode> {
     }
     all.extend([false, true].map(|upper| StatusCode::AtBoundary(Boundary::Height { upper })));
     all.extend((0..MAX_KEEP_OUT as u8).map(|zone| StatusCode::AtBoundary(Boundary::KeepOut { zone })));
+    all.extend(
+        [Singularity::Wrist, Singularity::Elbow, Singularity::Shoulder].map(|s| StatusCode::Kinematic(KinematicLimit::Singularity(s))),
+    );
+    all.extend((0..6).map(|j| StatusCode::Kinematic(KinematicLimit::JointLimit(j))));
+    all.extend((0..6).map(|j| StatusCode::Kinematic(KinematicLimit::JointSpeed(j))));
     all.extend(causes.into_iter().map(StatusCode::Fault));
     all
 }
@@ -305,6 +312,9 @@ fn status_name(s: StatusCode) -> &'static str {
         StatusCode::AtBoundary(Boundary::Allowed { .. }) => "AtBoundary(Allowed)",
         StatusCode::AtBoundary(Boundary::Height { .. }) => "AtBoundary(Height)",
         StatusCode::AtBoundary(Boundary::KeepOut { .. }) => "AtBoundary(KeepOut)",
+        StatusCode::Kinematic(KinematicLimit::Singularity(_)) => "Kinematic(Singularity)",
+        StatusCode::Kinematic(KinematicLimit::JointLimit(_)) => "Kinematic(JointLimit)",
+        StatusCode::Kinematic(KinematicLimit::JointSpeed(_)) => "Kinematic(JointSpeed)",
         StatusCode::Disabled => "Disabled",
         StatusCode::Holding(HoldReason::NoEstimate) => "Holding(NoEstimate)",
         StatusCode::Holding(HoldReason::StaleEstimate) => "Holding(StaleEstimate)",
@@ -321,6 +331,7 @@ fn status_name(s: StatusCode) -> &'static str {
         StatusCode::Fault(FaultCause::OperatorStop) => "Fault(OperatorStop)",
         StatusCode::Fault(FaultCause::NonFiniteCommand) => "Fault(NonFiniteCommand)",
         StatusCode::Fault(FaultCause::FollowerStalled) => "Fault(FollowerStalled)",
+        StatusCode::Fault(FaultCause::JointStateInvalid) => "Fault(JointStateInvalid)",
     }
 }
 
@@ -441,6 +452,7 @@ fn messages() -> Vec<(&'static str, serde_json::Value)> {
         law: plyfollow_core::Law::Proportional,
         feedforward: PerAxis::default(),
         estimate_age_ms: Some(0.0),
+        condition_number: Some(1.0),
         command: [0.0; 6],
         period: LoopStats::default(),
         estimate_rate_hz: 0.0,

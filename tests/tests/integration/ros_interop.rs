@@ -242,6 +242,7 @@ fn cell_messages() -> (Vec<u8>, Vec<u8>, Vec<u8>, Vec<u8>) {
         law: plyfollow_core::Law::Proportional,
         feedforward: PerAxis::default(),
         estimate_age_ms: Some(50.0),
+        condition_number: Some(1.0),
         command: [0.0, 0.05, 0.0, 0.0, 0.0, 0.0],
         period: LoopStats::default(),
         estimate_rate_hz: 30.0,

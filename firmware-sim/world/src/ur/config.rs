@@ -1,5 +1,6 @@
 //! Configuration of the emulated controller.
 
+use plyfollow_core::RobotModel;
 use serde::{Deserialize, Serialize};
 
 use super::UrError;
@@ -35,6 +36,9 @@ pub struct UrConfig {
     pub series: UrSeries,
     /// Explicit controller rate in Hz; overrides `series` when set (1..=10000).
     pub rate_hz: Option<f64>,
+    /// The arm (`ur5e`, …; the names of `core.kinematics.model`): its DH parameters move the
+    /// joints, its maximum joint speeds raise protective stops (rule S3).
+    pub model: RobotModel,
     /// Initial TCP position in base, metres.
     pub initial_position_m: [f64; 3],
     /// Initial TCP orientation in base as a rotation vector, radians (norm ≤ 2π).
@@ -58,6 +62,7 @@ impl Default for UrConfig {
         UrConfig {
             series: UrSeries::E,
             rate_hz: None,
+            model: RobotModel::Ur5,
             initial_position_m: [0.0, 0.35, 0.40],
             initial_rotation_vector_rad: [0.0, 0.0, 0.0],
             tcp_speed_limit_m_s: 1.0,

@@ -1,24 +1,18 @@
-//! UR5 kinematics (UR's published DH parameters) and twist integration.
+//! The emulated arm's kinematics and twist integration, for any UR model: the DH parameters
+//! are the control core's ([`plyfollow_core::RobotModel::dh`], UR's published ones), so the
+//! emulation and the core's singularity checks agree on the arm by construction.
 //!
-//! DH convention: `T_i = Rz(θi)·Tz(di)·Tx(ai)·Rx(αi)` with
-//! `d = (0.089159, 0, 0, 0.10915, 0.09465, 0.0823)`, `a = (0, −0.425, −0.39225, 0, 0, 0)`,
-//! `α = (π/2, 0, 0, π/2, −π/2, 0)`. The base frame is DH frame 0 (the controller's base frame), the
-//! TCP is DH frame 6 (the flange).
+//! DH convention: `T_i = Rz(θi)·Tz(di)·Tx(ai)·Rx(αi)`, `α = (π/2, 0, 0, π/2, −π/2, 0)`. The base
+//! frame is DH frame 0 (the controller's base frame), the TCP is DH frame 6 (the flange).
 //!
 //! The analytic inverse (after Hawkins, "Analytic inverse kinematics for the Universal Robots
-//! UR-5/UR-10 arms") gives up to eight solutions; each is checked by forward kinematics before it
-//! is returned.
+//! UR-5/UR-10 arms", which holds for every UR: the same joint layout, other lengths) gives up to
+//! eight solutions; each is checked by forward kinematics before it is returned.
 
-use core::f64::consts::{FRAC_PI_2, PI, TAU};
+use core::f64::consts::{PI, TAU};
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
-
-/// UR5 link offsets d1..d6, metres.
-pub const UR5_D: [f64; 6] = [0.089159, 0.0, 0.0, 0.10915, 0.09465, 0.0823];
-/// UR5 link lengths a1..a6, metres.
-pub const UR5_A: [f64; 6] = [0.0, -0.425, -0.39225, 0.0, 0.0, 0.0];
-/// UR5 link twists α1..α6, radians.
-pub const UR5_ALPHA: [f64; 6] = [FRAC_PI_2, 0.0, 0.0, FRAC_PI_2, -FRAC_PI_2, 0.0];
+pub use plyfollow_core::kinematics::Dh;
 
 /// Position tolerance of the FK check on IK solutions, metres.
 const IK_POS_TOL: f64 = 1e-7;
@@ -27,17 +21,10 @@ const IK_ROT_TOL: f64 = 1e-7;
 /// Below this `|sin θ5|` the wrist is singular and θ6 is taken from the hint.
 const WRIST_SINGULAR: f64 = 1e-9;
 
-fn link(i: usize, theta: f64) -> Isometry3<f64> {
-    let (s, c) = theta.sin_cos();
-    let rot =
-        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), theta) * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), UR5_ALPHA[i]);
-    Isometry3::from_parts(Translation3::new(UR5_A[i] * c, UR5_A[i] * s, UR5_D[i]), rot)
-}
-
 /// Forward kinematics: the flange pose in base for joint angles `q` (radians).
 #[must_use]
-pub fn forward(q: &[f64; 6]) -> Isometry3<f64> {
-    (0..6).fold(Isometry3::identity(), |t, i| t * link(i, q[i]))
+pub fn forward(dh: &Dh, q: &[f64; 6]) -> Isometry3<f64> {
+    dh.forward(q)
 }
 
 /// Wraps an angle into (−π, π].
@@ -50,7 +37,8 @@ fn wrap(a: f64) -> f64 {
 /// verified by forward kinematics). At the wrist singularity (sin θ5 ≈ 0) θ6 is set to `q6_hint`.
 /// Empty when the pose is unreachable (or not finite).
 #[must_use]
-pub fn inverse(pose: &Isometry3<f64>, q6_hint: f64) -> Vec<[f64; 6]> {
+pub fn inverse(dh: &Dh, pose: &Isometry3<f64>, q6_hint: f64) -> Vec<[f64; 6]> {
+    let link = |i: usize, theta: f64| dh.link_transform(i, theta);
     let mut out = Vec::with_capacity(8);
     let p = pose.translation.vector;
     let r = pose.rotation.to_rotation_matrix();
@@ -58,8 +46,8 @@ pub fn inverse(pose: &Isometry3<f64>, q6_hint: f64) -> Vec<[f64; 6]> {
     if !p.iter().chain(m.iter()).all(|v| v.is_finite()) {
         return out;
     }
-    let (d4, d6) = (UR5_D[3], UR5_D[5]);
-    let (a2, a3) = (UR5_A[1], UR5_A[2]);
+    let (d4, d6) = (dh.d[3], dh.d[5]);
+    let (a2, a3) = (dh.a[1], dh.a[2]);
     // Wrist centre (origin of frame 5).
     let z6 = m.column(2);
     let p05 = p - d6 * z6;
@@ -96,7 +84,7 @@ pub fn inverse(pose: &Isometry3<f64>, q6_hint: f64) -> Vec<[f64; 6]> {
                 let theta2 = y.atan2(x) - (a3 * theta3.sin()).atan2(a2 + a3 * theta3.cos());
                 let theta4 = theta234 - theta2 - theta3;
                 let q = [wrap(theta1), wrap(theta2), wrap(theta3), wrap(theta4), wrap(theta5), wrap(theta6)];
-                let f = forward(&q);
+                let f = dh.forward(&q);
                 if (f.translation.vector - p).norm() < IK_POS_TOL && f.rotation.angle_to(&pose.rotation) < IK_ROT_TOL {
                     out.push(q);
                 }
@@ -113,9 +101,9 @@ pub fn inverse(pose: &Isometry3<f64>, q6_hint: f64) -> Vec<[f64; 6]> {
 /// each joint shifted by a multiple of 2π towards `previous` while staying within ±2π (UR's joint
 /// range). `None` when the pose is unreachable.
 #[must_use]
-pub fn inverse_nearest(pose: &Isometry3<f64>, previous: &[f64; 6]) -> Option<[f64; 6]> {
+pub fn inverse_nearest(dh: &Dh, pose: &Isometry3<f64>, previous: &[f64; 6]) -> Option<[f64; 6]> {
     let mut best: Option<([f64; 6], f64)> = None;
-    for sol in inverse(pose, previous[5]) {
+    for sol in inverse(dh, pose, previous[5]) {
         let mut q = sol;
         let mut cost = 0.0;
         for (j, qj) in q.iter_mut().enumerate() {

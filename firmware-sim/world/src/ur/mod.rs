@@ -1,5 +1,5 @@
 //! The emulated Universal Robots controller: UR's Modbus register map, the follower program's
-//! behaviour, a UR5 arm (kinematics, `speedl`-like motion, safety system) and fault injection.
+//! behaviour, a UR arm of any model (kinematics, `speedl`-like motion, safety system) and fault injection.
 //!
 //! The controller model [`UrSim`] is sans-IO: no clock, no sockets, no threads. Time advances only
 //! through [`UrSim::step`], one controller cycle (`1 / rate`: 500 Hz for the e-Series, 125 Hz for
@@ -78,7 +78,7 @@
 //!   the achieved twist are set to 0 (an immediate halt, no ramp), and F1–F8 no longer run.
 //!   `reg[140]` keeps its value. Writes to 128–255 are still stored but not consumed.
 //!
-//! # The controller (rules M1–M2, S1–S4)
+//! # The controller (rules M1–M2, S1–S5)
 //!
 //! - **M1 (`speedl` / `stopl`).** The achieved base-frame twist `u` moves towards the target by
 //!   at most `a·dt` in linear speed and `a_rot·dt` in angular speed (the follower passes
@@ -88,8 +88,8 @@
 //! - **M2 (integration).** `p := p + ū·dt`, `R := exp([ω̄]×·dt)·R` (base-frame angular velocity,
 //!   left-multiplied), with `ū`, `ω̄` the mean of the twist before and after M1 (exact for the
 //!   piecewise constant accelerations of M1). The rotation vector in 403–405 is the scaled axis of
-//!   `R` (angle in 0..=π); angles are never added component-wise. Joints follow from the UR5
-//!   analytic inverse kinematics, choosing the solution nearest the previous joints (each joint
+//!   `R` (angle in 0..=π); angles are never added component-wise. Joints follow from the configured
+//!   model's (`[ur] model`, default the CB3 `ur5`) analytic inverse kinematics, choosing the solution nearest the previous joints (each joint
 //!   within ±2π, UR's joint range); IK runs only on cycles where the TCP moves.
 //! - **S1 (speed limit).** If after M1 `|v| >` the TCP speed limit or `|w| >` the angular limit
 //!   (strictly greater), a protective stop is raised: 261 := 1, 266 := 3, `u := 0` and that cycle's
@@ -98,6 +98,9 @@
 //!   pose and joints stay at the last reachable ones (F9).
 //! - **S3 (unlock).** [`UrSim::unlock_protective_stop`] clears 261 (266 → 1 unless an emergency
 //!   stop is active); the program restarts at F0 if nothing else keeps it stopped.
+//! - **S5 (joint speed).** If a joint would move faster than the model's maximum joint speed
+//!   ([`plyfollow_core::RobotModel::max_joint_speeds`]), as a twist near a singularity makes it,
+//!   a protective stop is raised and the pose and joints stay where they were (F9).
 //! - **S4 (emergency stop).** [`UrSim::set_emergency_stop`]`(true)` sets 262 := 1, 266 := 7 and
 //!   stops the program (F9); releasing it clears 262, 266 returns to 3 if a protective stop is
 //!   still latched, else 1, and the program restarts at F0 if it may.
@@ -108,7 +111,7 @@
 //!   while the follower program is stopped or during an emergency stop: the bridge must use
 //!   261/262/266 and 141, not 258, to see stops.
 //! - The follower shows status 0 (idle) during protective and emergency stops and while stopped.
-//! - The TCP is the UR5 flange (tool0, DH frame 6); there is no tool offset.
+//! - The TCP is the flange (tool0, DH frame 6); there is no tool offset.
 //! - `FreezeRegisters`: reads return the snapshot of the whole map taken when the freeze began;
 //!   writes are acknowledged and discarded (the follower never sees them), as if the controller's
 //!   Modbus interface were stuck. The follower and the robot keep running on the registers as they

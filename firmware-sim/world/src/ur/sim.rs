@@ -61,6 +61,8 @@ pub enum ProtectiveStopCause {
     AngularSpeed(f64),
     /// S2: the pose the motion led to has no IK solution.
     Unreachable,
+    /// S5: a joint (0 = base … 5 = wrist 3) moved faster (rad/s) than the model's maximum.
+    JointSpeed(u8, f64),
     /// Raised by a fault or [`UrSim::raise_protective_stop`].
     Injected,
 }
@@ -100,10 +102,12 @@ struct RegisterImage {
     tcp: [u16; TCP_BLOCK],
 }
 
-/// The emulated UR controller: registers, follower program, UR5 motion and safety. Sans-IO; see
+/// The emulated UR controller: registers, follower program, the arm's motion and safety. Sans-IO; see
 /// the module docs for the rules.
 #[derive(Debug, Clone)]
 pub struct UrSim {
+    dh: kinematics::Dh,
+    max_joint_speeds: [f64; 6],
     rate_hz: f64,
     dt: f64,
     speed_limit: f64,
@@ -152,15 +156,18 @@ impl UrSim {
             Translation3::new(x, y, z),
             UnitQuaternion::from_scaled_axis(Vector3::new(rx, ry, rz)),
         );
-        let joints = kinematics::inverse_nearest(&pose, &IK_SEED).ok_or_else(|| UrError::InvalidConfig {
+        let dh = config.model.dh();
+        let joints = kinematics::inverse_nearest(&dh, &pose, &IK_SEED).ok_or_else(|| UrError::InvalidConfig {
             field: "initial_position_m",
             value: format!(
                 "{:?} with rotation vector {:?}",
                 config.initial_position_m, config.initial_rotation_vector_rad
             ),
-            reason: "initial pose is not reachable by the UR5",
+            reason: "initial pose is not reachable by the configured model",
         })?;
         let mut sim = UrSim {
+            dh,
+            max_joint_speeds: config.model.max_joint_speeds(),
             rate_hz,
             dt: 1.0 / rate_hz,
             speed_limit: config.tcp_speed_limit_m_s,
@@ -257,8 +264,17 @@ impl UrSim {
             *m = 0.5 * (a + b);
         }
         let pose = kinematics::integrate(&self.pose, &mean, self.dt);
-        match kinematics::inverse_nearest(&pose, &self.joints) {
+        match kinematics::inverse_nearest(&self.dh, &pose, &self.joints) {
             Some(q) => {
+                // S5: near a singularity a small twist needs fast joints; beyond the model's
+                // maximum the safety system stops the arm where it is.
+                for (j, (new, old)) in q.iter().zip(self.joints.iter()).enumerate() {
+                    let speed = (new - old).abs() / self.dt;
+                    if speed > self.max_joint_speeds[j] {
+                        self.raise(ProtectiveStopCause::JointSpeed(j as u8, speed));
+                        return;
+                    }
+                }
                 self.pose = pose;
                 self.joints = q;
             }
@@ -456,7 +472,7 @@ impl UrSim {
         finite("tcp pose translation", pose.translation.vector.as_slice())?;
         finite("tcp pose rotation", pose.rotation.coords.as_slice())?;
         self.pose = *pose;
-        match kinematics::inverse_nearest(pose, &self.joints) {
+        match kinematics::inverse_nearest(&self.dh, pose, &self.joints) {
             Some(q) => {
                 self.joints = q;
                 Ok(true)
@@ -469,7 +485,7 @@ impl UrSim {
     pub fn set_joints(&mut self, q: &[f64; 6]) -> Result<(), UrError> {
         finite("joints", q)?;
         self.joints = *q;
-        self.pose = kinematics::forward(q);
+        self.pose = self.dh.forward(q);
         Ok(())
     }
 }

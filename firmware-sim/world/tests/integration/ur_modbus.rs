@@ -16,6 +16,9 @@ use plyfollow_world::ur::{
 use tokio_modbus::client::Context;
 use tokio_modbus::prelude::*;
 
+/// The emulated controller's default arm, the CB3 UR5.
+const UR5: kinematics::Dh = plyfollow_core::RobotModel::Ur5.dh();
+
 // ---------- helpers ----------
 
 struct Rig {
@@ -388,7 +391,7 @@ async fn rotation_integrates_as_a_composition_not_a_sum() {
         assert!((f64::from(regs[3 + i]) - rv[i] * 1e3).abs() <= 0.5 + 1e-6, "rotation register {i}");
     }
     // The joints follow the pose.
-    let fk = kinematics::forward(&rig.sim(|s| s.joints()));
+    let fk = kinematics::forward(&UR5, &rig.sim(|s| s.joints()));
     assert!((fk.translation.vector - end.translation.vector).norm() < 1e-9);
     assert!(fk.rotation.angle_to(&end.rotation) < 1e-9);
 }
@@ -418,30 +421,30 @@ fn ik_round_trips_and_picks_the_nearest_solution() {
         [0.0, -FRAC_PI_2, FRAC_PI_2, -FRAC_PI_2, -FRAC_PI_2, 0.0],
     ];
     for q in qs {
-        let t = kinematics::forward(&q);
-        let sols = kinematics::inverse(&t, q[5]);
+        let t = kinematics::forward(&UR5, &q);
+        let sols = kinematics::inverse(&UR5, &t, q[5]);
         // Generic poses have up to 8 solutions (one of these poses has 6: two branches out of reach).
         assert!(sols.len() >= 6, "{q:?}");
         for s in &sols {
-            let f = kinematics::forward(s);
+            let f = kinematics::forward(&UR5, s);
             assert!((f.translation.vector - t.translation.vector).norm() < 1e-9);
             assert!(f.rotation.angle_to(&t.rotation) < 1e-9);
         }
         // The original is among them and is the nearest to a slightly perturbed seed.
         let seed: [f64; 6] = core::array::from_fn(|i| q[i] + 0.01 * (i as f64 - 2.5));
-        let n = kinematics::inverse_nearest(&t, &seed).unwrap();
+        let n = kinematics::inverse_nearest(&UR5, &t, &seed).unwrap();
         for i in 0..6 {
             assert!((n[i] - q[i]).abs() < 1e-9, "{q:?} → {n:?}");
         }
     }
     // Continuity: joints shifted by 2π stay on the seed's side.
     let q = [0.3, -1.2, 1.4, -1.7, -1.5, 3.1];
-    let t = kinematics::forward(&q);
-    let n = kinematics::inverse_nearest(&t, &[0.3, -1.2, 1.4, -1.7, -1.5, -3.2]).unwrap();
+    let t = kinematics::forward(&UR5, &q);
+    let n = kinematics::inverse_nearest(&UR5, &t, &[0.3, -1.2, 1.4, -1.7, -1.5, -3.2]).unwrap();
     assert!((n[5] - (3.1 - 2.0 * PI)).abs() < 1e-9);
     // Out of reach.
-    assert!(kinematics::inverse(&pose([2.0, 0.0, 0.0], [0.0; 3]), 0.0).is_empty());
-    assert!(kinematics::inverse_nearest(&pose([0.0, 0.0, 1.2], [0.0; 3]), &q).is_none());
+    assert!(kinematics::inverse(&UR5, &pose([2.0, 0.0, 0.0], [0.0; 3]), 0.0).is_empty());
+    assert!(kinematics::inverse_nearest(&UR5, &pose([0.0, 0.0, 1.2], [0.0; 3]), &q).is_none());
 }
 
 #[tokio::test]
@@ -450,7 +453,7 @@ async fn initial_pose_and_joints_agree() {
     let mut ctx = rig.client().await;
     let p = rig.sim(|s| s.tcp_pose());
     assert!((p.translation.vector - Vector3::new(0.0, 0.35, 0.40)).norm() < 1e-15);
-    let fk = kinematics::forward(&rig.sim(|s| s.joints()));
+    let fk = kinematics::forward(&UR5, &rig.sim(|s| s.joints()));
     assert!((fk.translation.vector - p.translation.vector).norm() < 1e-9);
     assert_eq!(pose_regs(&mut ctx).await, [0, 3500, 4000, 0, 0, 0]);
     let st = rig.sim(|s| s.status());
@@ -534,7 +537,7 @@ async fn angular_overspeed_and_unreachable_pose_stop_the_robot() {
     assert_eq!(st.protective_stop_cause, Some(ProtectiveStopCause::Unreachable));
     let (p, q) = rig.sim(|s| (s.tcp_pose(), s.joints()));
     assert!(p.translation.y > 0.6 && p.translation.y < 1.0, "{}", p.translation.y);
-    let fk = kinematics::forward(&q);
+    let fk = kinematics::forward(&UR5, &q);
     assert!(
         (fk.translation.vector - p.translation.vector).norm() < 1e-9,
         "joints match the held pose"

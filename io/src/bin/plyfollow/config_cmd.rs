@@ -87,6 +87,29 @@ pub fn run(cmd: ConfigCmd) -> anyhow::Result<ExitCode> {
                     w.keep_out.as_slice().len()
                 );
             }
+            let k = &c.core.kinematics;
+            match k.model {
+                None => println!(
+                    "  kinematics  none: no singularity, joint limit or joint speed check (set core.kinematics.model; README \"Where the robot may go\")"
+                ),
+                Some(m) => {
+                    let speeds = k.joint_speed_limits_rad_s.unwrap_or(m.max_joint_speeds()).map(f64::to_degrees);
+                    println!(
+                        "  kinematics  {m} · slow from condition {} · stop at {} · joints slow {:.0}° and stop {:.0}° before their limits · joint speeds to {:.0} % of [{:.0} {:.0} {:.0} {:.0} {:.0} {:.0}]°/s",
+                        k.slow_condition,
+                        k.stop_condition,
+                        k.joint_slow_rad.to_degrees(),
+                        k.joint_margin_rad.to_degrees(),
+                        k.joint_speed_share * 100.0,
+                        speeds[0],
+                        speeds[1],
+                        speeds[2],
+                        speeds[3],
+                        speeds[4],
+                        speeds[5]
+                    );
+                }
+            }
             if c.sim.is_some() {
                 println!("  [sim]       present: the simulator's tables (checked by plyfollow-sim, not here)");
             }

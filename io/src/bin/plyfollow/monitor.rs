@@ -130,6 +130,12 @@ fn render_control(o: &mut String, v: &View) {
             if let Some(b) = s.limits.boundary {
                 limits.push(format!("stopping at {b}"));
             }
+            if let Some(k) = s.limits.kinematic {
+                limits.push(format!("slowed {k}"));
+            }
+            if let Some(c) = s.condition_number {
+                limits.push(format!("condition {c:.1}"));
+            }
             if s.limits.speed {
                 limits.push("speed".to_owned());
             }
@@ -270,6 +276,12 @@ fn render_robot(o: &mut String, v: &View) {
                 p[5],
                 r.poll_us as f64 * 1e-3,
                 v.robot_count
+            );
+            let q = r.joints.map(f64::to_degrees);
+            let _ = writeln!(
+                o,
+                "  joints    [{:+.1} {:+.1} {:+.1} {:+.1} {:+.1} {:+.1}]° (base … wrist 3)",
+                q[0], q[1], q[2], q[3], q[4], q[5]
             );
             if let Some(e) = &r.last_error {
                 let _ = writeln!(o, "  link      {e}");
