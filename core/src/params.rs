@@ -322,6 +322,22 @@ fn each(names: [&'static str; 5], v: &[f64; 5], check: fn(&'static str, f64) -> 
 }
 
 impl Params {
+    /// The longest controlled stop from any admissible command, seconds: the limits' own
+    /// ([`LimitParams::stop_time_s`]) without a workspace. With one, up to `√3` times the linear
+    /// part: where the TCP jumps (a new robot pose far from the one before) the governor first
+    /// brakes each axis into its bound, a path to rest up to the command's L1 norm long, which
+    /// the acceleration limit covers at `linear_acceleration` per second (each step shortens
+    /// the L1 norm by at least its own length, since every axis's interval holds zero).
+    pub fn stop_time_s(&self) -> f64 {
+        let l = &self.limits;
+        if self.workspace.is_everywhere() {
+            return l.stop_time_s();
+        }
+        let lin = libm::sqrt(3.0) * l.linear_speed / l.linear_acceleration;
+        let ang = l.angular_speed / l.angular_acceleration;
+        if lin > ang { lin } else { ang }
+    }
+
     /// Rejects inconsistent parameters with an error that names the first bad one.
     pub fn validate(&self) -> Result<(), ParamError> {
         if self.control_period_us.micros == 0 {

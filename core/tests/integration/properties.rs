@@ -91,6 +91,16 @@ fn operator() -> impl Strategy<Value = Operator> {
     ]
 }
 
+/// Mostly an arm near a regular pose (the flange down, in front of the base), now and then
+/// anywhere, singularities and joint limits included.
+fn joints() -> impl Strategy<Value = [f64; 6]> {
+    let near = proptest::array::uniform6(-0.4..0.4f64).prop_map(|d| {
+        let regular = [0.0, -1.9, 1.9, -1.57, -1.57, 0.0];
+        core::array::from_fn(|i| regular[i] + d[i])
+    });
+    prop_oneof![6 => near, 1 => proptest::array::uniform6(-3.2..3.2f64)]
+}
+
 fn input() -> impl Strategy<Value = Input> {
     // Mostly below the default max_spread (1.5 cm, 2.5°), now and then anything.
     let spread = prop_oneof![20 => proptest::array::uniform5(0.0..0.015f64), 1 => proptest::array::uniform5(value(0.0..1.0))];
@@ -114,7 +124,7 @@ fn input() -> impl Strategy<Value = Input> {
         prop_oneof![200 => Just(1u16), 20 => Just(2u16), 1 => 0u16..=20, 1 => Just(5u16)],
         proptest::bool::weighted(0.99),
         proptest::bool::weighted(0.97),
-        (proptest::array::uniform6(-3.2..3.2f64), proptest::bool::weighted(0.01)),
+        (joints(), proptest::bool::weighted(0.01)),
     )
         .prop_map(
             |(age_us, pose, running, protective_stop, emergency_stop, safety_mode, follower_taking, executing, (joints, off_pose))| {
@@ -344,7 +354,7 @@ fn feed_robot(c: &mut Controller, robot: &mut Option<(Instant, bool)>, now: Inst
 fn check(p: &Params, inputs: &[Input]) -> Result<(Vec<TickOutput>, Vec<Event>, Coverage), TestCaseError> {
     const TOL: f64 = 1e-9;
     let l = p.limits;
-    let stop_s = l.stop_time_s();
+    let stop_s = p.stop_time_s();
     let mut c = Controller::new(*p).unwrap();
     let mut now = Instant::from_secs(100);
     let mut prev_tick: Option<Instant> = None;
@@ -527,7 +537,11 @@ fn check(p: &Params, inputs: &[Input]) -> Result<(Vec<TickOutput>, Vec<Event>, C
         );
         cov.stale_stops += usize::from(stale && !prev_cmd.is_zero());
         if out.mode == Mode::Following {
-            prop_assert!(matches!(out.status.code(), 0..=3 | 30..=45), "status {:?} in Following", out.status);
+            prop_assert!(
+                matches!(out.status.code(), 0..=3 | 30..=45 | 50..=52 | 60..=65 | 70..=75),
+                "status {:?} in Following",
+                out.status
+            );
         }
 
         cov.moving_ticks += usize::from(!cmd.is_zero());
@@ -569,6 +583,9 @@ fn moving_then_silent(law: Law) -> impl Strategy<Value = (Params, Vec<Input>)> {
         p.workspace = WorkspaceParams::default();
         // No kinematic checks either: they might stop the arm at this pose for good.
         p.kinematics = KinematicParams::default();
+        // No dead band: the robot could catch up with the last estimates and rest inside it
+        // before they go stale, and the watchdog would have nothing to stop.
+        p.dead_band = PerAxis::default();
         // A healthy cell: robot states and estimates arrive well within their watchdogs.
         let w = &mut p.watchdog;
         w.robot_state_timeout_us.micros = w.robot_state_timeout_us.micros.max(2 * MAX_TICK_GAP_US);

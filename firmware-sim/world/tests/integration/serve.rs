@@ -33,6 +33,7 @@ async fn serve_publishes_stamped_frames_and_answers_modbus_and_unlocks_on_reques
         stop: Some(stop.clone()),
         epoch: None,
     };
+    let y0 = cfg.config.robot.initial_position_m[1];
     let server = tokio::spawn(serve(cfg, common::script("stand_still"), opts));
 
     // A Zenoh client in another session.
@@ -79,7 +80,7 @@ async fn serve_publishes_stamped_frames_and_answers_modbus_and_unlocks_on_reques
     let state = ctx.read_holding_registers(regs::ROBOT_MODE, 18).await.unwrap().unwrap();
     assert_eq!(state[0], 7);
     let pose = ctx.read_input_registers(regs::TCP_X, 6).await.unwrap().unwrap();
-    assert_eq!(decode_signed(pose[1]), 3500, "y = 0.35 m in 0.1 mm");
+    assert_eq!(i32::from(decode_signed(pose[1])), (y0 * 1e4).round() as i32, "y = {y0} m in 0.1 mm");
 
     // Command +y faster than the safety limit: the robot accelerates, then stops protectively.
     let start = ctx.read_holding_registers(regs::LAST_SEQ, 1).await.unwrap().unwrap()[0];

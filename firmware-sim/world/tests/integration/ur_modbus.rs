@@ -470,8 +470,9 @@ async fn overspeed_raises_a_protective_stop_until_unlocked() {
     let rig = Rig::default().await;
     let mut ctx = rig.client().await;
 
-    // 1.5 m/s at 5 m/s²: the achieved speed passes 1.0 m/s after ≈ 100 cycles.
-    write(&mut ctx, 128, &block(1, 1, [0.0, 1.5, 0.0], [0.0; 3], 5000, 5000)).await;
+    // 1.5 m/s at 5 m/s²: the achieved speed passes 1.0 m/s after ≈ 100 cycles. Sideways (+x),
+    // about the base: along +y the arm's elbow would pass the UR5's 180°/s first (S5).
+    write(&mut ctx, 128, &block(1, 1, [1.5, 0.0, 0.0], [0.0; 3], 5000, 5000)).await;
     let mut tripped_at = None;
     for k in 1..=150 {
         rig.step(1);
@@ -492,7 +493,7 @@ async fn overspeed_raises_a_protective_stop_until_unlocked() {
     assert_eq!(read(&mut ctx, 140, 2).await, [1, 0], "follower idle");
     let held = rig.sim(|s| s.tcp_pose());
     // Blocks are not consumed while stopped; the robot stays put.
-    write(&mut ctx, 128, &block(2, 1, [0.0, 0.1, 0.0], [0.0; 3], 500, 5000)).await;
+    write(&mut ctx, 128, &block(2, 1, [0.1, 0.0, 0.0], [0.0; 3], 500, 5000)).await;
     rig.step(200);
     assert_eq!(rig.sim(|s| s.tcp_pose()), held);
     assert_eq!(read(&mut ctx, 140, 2).await, [1, 0]);
@@ -505,10 +506,10 @@ async fn overspeed_raises_a_protective_stop_until_unlocked() {
     rig.step(10);
     assert_eq!(read(&mut ctx, 140, 2).await, [2, 0]);
     assert_eq!(rig.sim(|s| s.tcp_pose()), held);
-    write(&mut ctx, 128, &block(3, 1, [0.0, 0.1, 0.0], [0.0; 3], 500, 5000)).await;
+    write(&mut ctx, 128, &block(3, 1, [0.1, 0.0, 0.0], [0.0; 3], 500, 5000)).await;
     rig.step(50);
     assert_eq!(read(&mut ctx, 140, 2).await, [3, 1]);
-    assert!(rig.sim(|s| s.tcp_pose()).translation.y > held.translation.y);
+    assert!(rig.sim(|s| s.tcp_pose()).translation.x > held.translation.x);
 }
 
 #[tokio::test]
@@ -525,7 +526,9 @@ async fn angular_overspeed_and_unreachable_pose_stop_the_robot() {
     assert_eq!(reg(&mut ctx, 266).await, 3);
     rig.sim(|s| s.unlock_protective_stop());
 
-    // Straight out of the workspace along +y: S2 stops at the last reachable pose.
+    // Straight out of the workspace along +y: as the arm stretches, the elbow turns ever faster
+    // for the same TCP speed, and S5 stops it at the last pose within its 180°/s, before S2's
+    // edge of reach.
     write(&mut ctx, 128, &block(2, 1, [0.0, 0.3, 0.0], [0.0; 3], 1000, 5000)).await;
     let mut k = 0;
     while !rig.sim(|s| s.status()).protective_stop {
@@ -534,7 +537,10 @@ async fn angular_overspeed_and_unreachable_pose_stop_the_robot() {
         assert!(k < 3000, "no stop");
     }
     let st = rig.sim(|s| s.status());
-    assert_eq!(st.protective_stop_cause, Some(ProtectiveStopCause::Unreachable));
+    assert!(
+        matches!(st.protective_stop_cause, Some(ProtectiveStopCause::JointSpeed(2, w)) if w > PI),
+        "{st:?}"
+    );
     let (p, q) = rig.sim(|s| (s.tcp_pose(), s.joints()));
     assert!(p.translation.y > 0.6 && p.translation.y < 1.0, "{}", p.translation.y);
     let fk = kinematics::forward(&UR5, &q);
@@ -545,6 +551,31 @@ async fn angular_overspeed_and_unreachable_pose_stop_the_robot() {
     rig.step(10);
     assert_eq!(rig.sim(|s| (s.tcp_pose(), s.joints())), (p, q));
     assert_eq!(reg(&mut ctx, 261).await, 1);
+
+    // S2: teleported to within 0.1 mm of the edge of reach and crept out of it at 1 mm/s (the
+    // elbow stays below its 180°/s), the first step past it has no IK solution.
+    rig.sim(|s| s.unlock_protective_stop());
+    let edge = rig.sim(|s| {
+        let mut at = s.tcp_pose();
+        for step in [1e-3, 1e-4] {
+            while s.set_tcp_pose(&at).unwrap() {
+                at.translation.y += step;
+            }
+            at.translation.y -= step;
+            assert!(s.set_tcp_pose(&at).unwrap());
+        }
+        at
+    });
+    write(&mut ctx, 128, &block(3, 1, [0.0, 0.001, 0.0], [0.0; 3], 1000, 5000)).await;
+    let mut k = 0;
+    while !rig.sim(|s| s.status()).protective_stop {
+        rig.step(1);
+        k += 1;
+        assert!(k < 3000, "no stop");
+    }
+    let st = rig.sim(|s| s.status());
+    assert_eq!(st.protective_stop_cause, Some(ProtectiveStopCause::Unreachable), "{st:?}");
+    assert!((rig.sim(|s| s.tcp_pose()).translation.y - edge.translation.y).abs() < 1e-3);
 }
 
 #[tokio::test]
