@@ -883,8 +883,8 @@ impl Controller {
         if let Some(k) = &self.kinematics {
             // With an implausible pose there is nothing to compare the joints with: that pose's
             // own fault is the one reported.
-            self.joints_invalid = pose_ok && !s.joints.is_some_and(|q| k.plausible(&q, &pose));
-            self.joints = if self.joints_invalid { None } else { s.joints };
+            self.joints = s.joints.filter(|q| pose_ok && k.plausible(q, &pose));
+            self.joints_invalid = pose_ok && self.joints.is_none();
         }
         if self.active()
             && let Some(cause) = self.robot_cause(now).filter(|c| *c != FaultCause::RobotStateTimeout)

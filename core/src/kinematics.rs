@@ -154,18 +154,13 @@ impl core::fmt::Display for RobotModel {
 }
 
 impl Dh {
-    /// The transform of link `i` (0-based) at joint angle `theta`.
-    fn link(&self, i: usize, theta: f64) -> Isometry3<f64> {
+    /// The transform of link `i` (0-based) at joint angle `theta` (the emulated controller's
+    /// inverse kinematics composes them too).
+    pub fn link(&self, i: usize, theta: f64) -> Isometry3<f64> {
         let (s, c) = (libm::sin(theta), libm::cos(theta));
         let rot =
             UnitQuaternion::from_axis_angle(&Vector3::z_axis(), theta) * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), self.alpha[i]);
         Isometry3::from_parts(Translation3::new(self.a[i] * c, self.a[i] * s, self.d[i]), rot)
-    }
-
-    /// The transform of link `i` (0-based) at `theta`, public for the emulated controller's
-    /// inverse kinematics.
-    pub fn link_transform(&self, i: usize, theta: f64) -> Isometry3<f64> {
-        self.link(i, theta)
     }
 
     /// Forward kinematics: the flange pose in base for joint angles `q` (radians).
@@ -218,9 +213,7 @@ impl Dh {
             Singularity::Shoulder
         }
     }
-}
 
-impl Dh {
     /// The singularity the joint motion from `q` to `ahead` approaches: the factor of
     /// [`Dh::singularity_factors`] that falls fastest, relative to its size (the factors
     /// multiply to `|det J|`, so this one is what drives the arm towards singular). The
@@ -348,22 +341,21 @@ impl Default for KinematicParams {
     }
 }
 
-const JOINT_MIN_NAMES: [&str; 6] = [
-    "kinematics.joint_min_rad[0]",
-    "kinematics.joint_min_rad[1]",
-    "kinematics.joint_min_rad[2]",
-    "kinematics.joint_min_rad[3]",
-    "kinematics.joint_min_rad[4]",
-    "kinematics.joint_min_rad[5]",
-];
-const JOINT_SPEED_NAMES: [&str; 6] = [
-    "kinematics.joint_speed_limits_rad_s[0]",
-    "kinematics.joint_speed_limits_rad_s[1]",
-    "kinematics.joint_speed_limits_rad_s[2]",
-    "kinematics.joint_speed_limits_rad_s[3]",
-    "kinematics.joint_speed_limits_rad_s[4]",
-    "kinematics.joint_speed_limits_rad_s[5]",
-];
+/// Key paths of per-joint parameters, so errors name the joint.
+macro_rules! joint_names {
+    ($prefix:literal) => {
+        [
+            concat!($prefix, "[0]"),
+            concat!($prefix, "[1]"),
+            concat!($prefix, "[2]"),
+            concat!($prefix, "[3]"),
+            concat!($prefix, "[4]"),
+            concat!($prefix, "[5]"),
+        ]
+    };
+}
+const JOINT_MIN_NAMES: [&str; 6] = joint_names!("kinematics.joint_min_rad");
+const JOINT_SPEED_NAMES: [&str; 6] = joint_names!("kinematics.joint_speed_limits_rad_s");
 
 fn bad(param: &'static str, problem: &'static str) -> Result<(), ParamError> {
     Err(ParamError { param, problem })

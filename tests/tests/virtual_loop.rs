@@ -478,38 +478,42 @@ fn pillar_at_x(c: &mut plyfollow_io::config::Config, s: &mut plyfollow_world::co
     c.core.workspace.keep_out.push(pillar).unwrap();
 }
 
-/// The person walks `by` (a scenario's `by` table) in 2 s, stands 3 s, walks back in 2 s and
-/// stands 3 s.
-fn there_and_back(axis: &str, by: f64) -> String {
+/// The person moves `by` on `key` of a scenario's `by` table (`x`, `y`, `ry_deg`, …) in
+/// `move_s`, stands 3 s, moves back in `move_s` and stands 3 s.
+fn there_and_back(key: &str, by: f64, move_s: f64) -> String {
     format!(
-        "name = \"there_and_back\"\ndescription = \"{axis} {by} and back\"\n\
+        "name = \"there_and_back\"\ndescription = \"{key} {by} and back\"\n\
          [[segment]]\nkind = \"hold\"\nduration_s = 1.0\n\
-         [[segment]]\nkind = \"move\"\nduration_s = 2.0\nby = {{ {axis} = {by} }}\n\
+         [[segment]]\nkind = \"move\"\nduration_s = {move_s}\nby = {{ {key} = {by} }}\n\
          [[segment]]\nkind = \"hold\"\nduration_s = 3.0\n\
-         [[segment]]\nkind = \"move\"\nduration_s = 2.0\nby = {{ {axis} = {} }}\n\
+         [[segment]]\nkind = \"move\"\nduration_s = {move_s}\nby = {{ {key} = {} }}\n\
          [[segment]]\nkind = \"hold\"\nduration_s = 3.0\n",
         -by
     )
 }
 
-/// Runs a person who walks the robot into a boundary and back; returns the extreme TCP
-/// coordinate on `axis` (the lowest when `towards` is negative), the status codes seen, the
-/// start and end TCP.
-fn into_the_boundary_and_back(c: &mut VirtualCell, axis: usize, towards: f64, test: &str) -> (f64, Vec<u16>, [f64; 6], [f64; 6]) {
+/// What a run of [`walk`] saw.
+struct Walk {
+    /// The status codes, repeats collapsed.
+    codes: Vec<u16>,
+    /// The largest condition number on `control/status`.
+    max_condition: f64,
+    hint: String,
+}
+
+/// Enables the cell; returns the command that replays `test`.
+fn enabled(c: &mut VirtualCell, test: &str) -> String {
     let hint = c.replay_hint(test);
     assert!(c.enable(2.0).unwrap(), "the core did not leave Disabled; replay: {hint}");
-    let start = c.record().tcp.last().unwrap().1;
-    let end_s = c.now_s() + 11.0;
+    hint
+}
+
+/// Runs the enabled cell for `secs` and checks that the emulated controller never stopped the
+/// arm, that the core followed throughout and that the kinematic checks were on.
+fn walk(c: &mut VirtualCell, secs: f64, hint: String) -> Walk {
+    let end_s = c.now_s() + secs;
     c.run_until(end_s).unwrap();
     let r = c.record();
-    let extreme = r
-        .tcp
-        .iter()
-        .map(|(_, p)| p[axis] * towards.signum())
-        .fold(f64::NEG_INFINITY, f64::max)
-        * towards.signum();
-    let mut codes: Vec<u16> = r.statuses.iter().map(|(_, s)| s.status_code).collect();
-    codes.dedup();
     for (_, s) in &r.robot {
         assert!(!s.protective_stop, "the emulated controller stopped the arm: {s:?}; replay: {hint}");
     }
@@ -517,40 +521,62 @@ fn into_the_boundary_and_back(c: &mut VirtualCell, axis: usize, towards: f64, te
         assert_eq!(s.mode, Mode::Following, "{}; replay: {hint}", s.status);
     }
     let conditions: Vec<f64> = r.statuses.iter().filter_map(|(_, s)| s.condition_number).collect();
-    let max_condition = conditions.iter().copied().fold(0.0, f64::max);
-    let end = r.tcp.last().unwrap().1;
-    eprintln!(
-        "{test}: TCP[{axis}] {:+.4} → extreme {extreme:+.4} → {:+.4} m; codes {codes:?}; condition ≤ {max_condition:.1}",
-        start[axis], end[axis]
-    );
     assert!(
         !conditions.is_empty(),
-        "no condition number on control/status: the kinematic checks are off"
+        "no condition number on control/status: the kinematic checks are off; replay: {hint}"
     );
-    (extreme, codes, start, end)
+    let mut codes: Vec<u16> = r.statuses.iter().map(|(_, s)| s.status_code).collect();
+    codes.dedup();
+    Walk {
+        codes,
+        max_condition: conditions.iter().copied().fold(0.0, f64::max),
+        hint,
+    }
+}
+
+/// Runs a person who walks the robot into a boundary and back ([`walk`]); returns what it saw,
+/// the extreme TCP coordinate on `axis` (the lowest when `towards` is negative), the start and
+/// end TCP.
+fn into_the_boundary_and_back(c: &mut VirtualCell, axis: usize, towards: f64, test: &str) -> (Walk, f64, [f64; 6], [f64; 6]) {
+    let hint = enabled(c, test);
+    let start = c.record().tcp.last().unwrap().1;
+    let w = walk(c, 11.0, hint);
+    let r = c.record();
+    let extreme = r
+        .tcp
+        .iter()
+        .map(|(_, p)| p[axis] * towards.signum())
+        .fold(f64::NEG_INFINITY, f64::max)
+        * towards.signum();
+    let end = r.tcp.last().unwrap().1;
+    eprintln!(
+        "{test}: TCP[{axis}] {:+.4} → extreme {extreme:+.4} → {:+.4} m; codes {:?}; condition ≤ {:.1}",
+        start[axis], end[axis], w.codes, w.max_condition
+    );
+    (w, extreme, start, end)
 }
 
 #[test]
 fn a_person_walking_the_robot_into_the_workspace_boundary_stops_it_there_and_leads_it_back_in_virtual_time() {
     let test = "a_person_walking_the_robot_into_the_workspace_boundary_stops_it_there_and_leads_it_back_in_virtual_time";
-    let mut c = walked(&there_and_back("x", 0.2), wall_at_x);
-    let (highest, codes, start, end) = into_the_boundary_and_back(&mut c, 0, 1.0, test);
+    let mut c = walked(&there_and_back("x", 0.2, 2.0), wall_at_x);
+    let (w, highest, start, end) = into_the_boundary_and_back(&mut c, 0, 1.0, test);
     // Stopped at the margin (0.13 m), not through it; 31 is "stopping at the allowed box's x max".
     assert!(highest <= 0.13 + 1e-3, "the TCP went to x = {highest}");
     assert!(highest > 0.12, "the TCP stopped at x = {highest}, short of the boundary");
-    assert!(codes.contains(&31), "codes {codes:?}");
+    assert!(w.codes.contains(&31), "codes {:?}", w.codes);
     assert!((end[0] - start[0]).abs() < 0.03, "did not follow back: {start:?} → {end:?}");
 }
 
 #[test]
 fn a_person_walking_the_robot_into_a_keep_out_box_stops_it_outside_and_leads_it_back_in_virtual_time() {
     let test = "a_person_walking_the_robot_into_a_keep_out_box_stops_it_outside_and_leads_it_back_in_virtual_time";
-    let mut c = walked(&there_and_back("x", 0.3), pillar_at_x);
-    let (highest, codes, start, end) = into_the_boundary_and_back(&mut c, 0, 1.0, test);
+    let mut c = walked(&there_and_back("x", 0.3, 2.0), pillar_at_x);
+    let (w, highest, start, end) = into_the_boundary_and_back(&mut c, 0, 1.0, test);
     // The pillar from 0.28 m grown by its 5 cm margin; 38 is "stopping at keep-out box keep_out[0]".
     assert!(highest <= 0.23 + 1e-3, "the TCP went to x = {highest}");
     assert!(highest > 0.22, "the TCP stopped at x = {highest}, short of the box");
-    assert!(codes.contains(&38), "codes {codes:?}");
+    assert!(w.codes.contains(&38), "codes {:?}", w.codes);
     assert!((end[0] - start[0]).abs() < 0.03, "did not follow back: {start:?} → {end:?}");
 }
 
@@ -560,16 +586,10 @@ fn a_person_stepping_towards_the_base_is_stopped_before_the_shoulder_singularity
     // No workspace: only the kinematic checks stand between the person and the singularity
     // (the wrist over the base's axis: y ≈ d4 = 0.174 m, the TCP starting at 0.35 m), where
     // the emulated UR10e would protective-stop for its joint speeds.
-    let mut c = walked(&there_and_back("y", -0.17), nearer_the_base);
-    let (lowest, codes, start, end) = into_the_boundary_and_back(&mut c, 1, -1.0, test);
-    let max_condition = c
-        .record()
-        .statuses
-        .iter()
-        .filter_map(|(_, s)| s.condition_number)
-        .fold(0.0, f64::max);
-    assert!(codes.contains(&52), "codes {codes:?}");
-    assert!(max_condition < 30.0 * 1.05, "went to condition {max_condition}");
+    let mut c = walked(&there_and_back("y", -0.17, 2.0), nearer_the_base);
+    let (w, lowest, start, end) = into_the_boundary_and_back(&mut c, 1, -1.0, test);
+    assert!(w.codes.contains(&52), "codes {:?}", w.codes);
+    assert!(w.max_condition < 30.0 * 1.05, "went to condition {}", w.max_condition);
     assert!(lowest > 0.15, "the TCP went to y = {lowest}");
     assert!((end[1] - start[1]).abs() < 0.03, "did not follow back: {start:?} → {end:?}");
 }
@@ -584,44 +604,24 @@ fn yawed(c: &mut plyfollow_io::config::Config, s: &mut plyfollow_world::config::
     s.robot.initial_rotation_vector_rad = [0.0, 0.0, -psi];
 }
 
-/// The person tilts their edge by `deg` about the ply's length (R's y) in 8 s, stands 3 s,
-/// tilts it back in 8 s and stands 3 s.
-fn tilt_and_back(deg: f64) -> String {
-    format!(
-        "name = \"tilt_and_back\"\ndescription = \"ry {deg}° and back\"\n\
-         [[segment]]\nkind = \"hold\"\nduration_s = 1.0\n\
-         [[segment]]\nkind = \"move\"\nduration_s = 8.0\nby = {{ ry_deg = {deg} }}\n\
-         [[segment]]\nkind = \"hold\"\nduration_s = 3.0\n\
-         [[segment]]\nkind = \"move\"\nduration_s = 8.0\nby = {{ ry_deg = {} }}\n\
-         [[segment]]\nkind = \"hold\"\nduration_s = 3.0\n",
-        -deg
-    )
-}
-
 #[test]
 fn a_person_tilting_the_ply_towards_a_wrist_singularity_is_stopped_before_it_in_virtual_time() {
     let test = "a_person_tilting_the_ply_towards_a_wrist_singularity_is_stopped_before_it_in_virtual_time";
-    let mut c = walked(&tilt_and_back(-100.0), yawed);
-    let hint = c.replay_hint(test);
-    assert!(c.enable(2.0).unwrap(), "the core did not leave Disabled; replay: {hint}");
+    // The person tilts their edge 100° about the ply's length (R's y) in 8 s, and back.
+    let mut c = walked(&there_and_back("ry_deg", -100.0, 8.0), yawed);
+    let hint = enabled(&mut c, test);
     let start = c.record().last_robot().unwrap().joints[4].to_degrees();
-    let end_s = c.now_s() + 23.0;
-    c.run_until(end_s).unwrap();
+    let Walk {
+        codes,
+        max_condition,
+        hint,
+    } = walk(&mut c, 23.0, hint);
     let r = c.record();
-    for (_, s) in &r.robot {
-        assert!(!s.protective_stop, "the emulated controller stopped the arm: {s:?}; replay: {hint}");
-    }
-    for (_, s) in &r.statuses {
-        assert_eq!(s.mode, Mode::Following, "{}; replay: {hint}", s.status);
-    }
     let wrist5: Vec<f64> = r.robot.iter().map(|(_, s)| s.joints[4].to_degrees()).collect();
     let nearest = wrist5
         .iter()
         .map(|q| q.abs().min((180.0 - q.abs()).abs()))
         .fold(f64::INFINITY, f64::min);
-    let max_condition = r.statuses.iter().filter_map(|(_, s)| s.condition_number).fold(0.0, f64::max);
-    let mut codes: Vec<u16> = r.statuses.iter().map(|(_, s)| s.status_code).collect();
-    codes.dedup();
     eprintln!(
         "{test}: θ5 {start:.1}° → nearest {nearest:.1}° from singular → {:.1}°; condition ≤ {max_condition:.1}; codes {codes:?}",
         wrist5.last().unwrap()

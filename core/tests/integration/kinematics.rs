@@ -15,7 +15,7 @@ use proptest::prelude::*;
 use crate::common::{Rng, World, flange_to_r, min_jerk};
 
 /// The joint origins of `config/<model>/default_kinematics.yaml` in UniversalRobots'
-/// `Universal_Robots_ROS2_Description` (commit 2221ec0f, 2024-10-14): `[x, y, z, roll, pitch,
+/// `Universal_Robots_ROS2_Description` (its commit 2221ec0f): `[x, y, z, roll, pitch,
 /// yaw]` for the shoulder, upper arm, forearm, wrist 1, wrist 2 and wrist 3 joints.
 const ROS_JOINT_ORIGINS: [(RobotModel, [[f64; 6]; 6]); 8] = [
     (RobotModel::Ur3e, origins(0.15185, -0.24355, -0.2132, 0.13105, 0.08535, 0.0921)),
@@ -328,7 +328,7 @@ fn led_towards_a_wrist_singularity(law: Law) {
     let dh = RobotModel::Ur5e.dh();
     let mut w = World::with_arm(ctl, dh, q0);
     // The axis of wrist 2 in R's frame: the person turns about it, towards θ5 = 0.
-    let frame4 = (0..4).fold(Isometry3::identity(), |t, i| t * dh.link_transform(i, q0[i]));
+    let frame4 = (0..4).fold(Isometry3::identity(), |t, i| t * dh.link(i, q0[i]));
     let axis_base = frame4.rotation * Vector3::z();
     let r = w.r_pose();
     let axis_r = r.rotation.inverse() * axis_base;

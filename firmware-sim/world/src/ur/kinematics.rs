@@ -21,12 +21,6 @@ const IK_ROT_TOL: f64 = 1e-7;
 /// Below this `|sin θ5|` the wrist is singular and θ6 is taken from the hint.
 const WRIST_SINGULAR: f64 = 1e-9;
 
-/// Forward kinematics: the flange pose in base for joint angles `q` (radians).
-#[must_use]
-pub fn forward(dh: &Dh, q: &[f64; 6]) -> Isometry3<f64> {
-    dh.forward(q)
-}
-
 /// Wraps an angle into (−π, π].
 fn wrap(a: f64) -> f64 {
     let w = a.rem_euclid(TAU);
@@ -38,7 +32,7 @@ fn wrap(a: f64) -> f64 {
 /// Empty when the pose is unreachable (or not finite).
 #[must_use]
 pub fn inverse(dh: &Dh, pose: &Isometry3<f64>, q6_hint: f64) -> Vec<[f64; 6]> {
-    let link = |i: usize, theta: f64| dh.link_transform(i, theta);
+    let link = |i: usize, theta: f64| dh.link(i, theta);
     let mut out = Vec::with_capacity(8);
     let p = pose.translation.vector;
     let r = pose.rotation.to_rotation_matrix();

@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use plyfollow_world::ur::{
     self, Fault, FaultSchedule, FollowerStatus, LinkFaults, ProtectiveStopCause, SafetyMode, TimedFault, UrConfig, UrError, UrSeries,
-    UrSim, decode_signed, encode_signed_saturating, kinematics, regs,
+    UrSim, UrStatus, decode_signed, encode_signed_saturating, kinematics, regs,
 };
 use tokio_modbus::client::Context;
 use tokio_modbus::prelude::*;
@@ -54,6 +54,19 @@ impl Rig {
 
     fn sim<R>(&self, f: impl FnOnce(&mut UrSim) -> R) -> R {
         f(&mut self.ur.lock().unwrap())
+    }
+
+    /// Steps until a protective stop is latched (at most `max` cycles) and returns the status.
+    fn step_until_protective_stop(&self, max: usize) -> UrStatus {
+        for _ in 0..max {
+            if self.sim(|s| s.status()).protective_stop {
+                break;
+            }
+            self.step(1);
+        }
+        let st = self.sim(|s| s.status());
+        assert!(st.protective_stop, "no protective stop within {max} cycles");
+        st
     }
 }
 
@@ -391,7 +404,7 @@ async fn rotation_integrates_as_a_composition_not_a_sum() {
         assert!((f64::from(regs[3 + i]) - rv[i] * 1e3).abs() <= 0.5 + 1e-6, "rotation register {i}");
     }
     // The joints follow the pose.
-    let fk = kinematics::forward(&UR5, &rig.sim(|s| s.joints()));
+    let fk = UR5.forward(&rig.sim(|s| s.joints()));
     assert!((fk.translation.vector - end.translation.vector).norm() < 1e-9);
     assert!(fk.rotation.angle_to(&end.rotation) < 1e-9);
 }
@@ -421,12 +434,12 @@ fn ik_round_trips_and_picks_the_nearest_solution() {
         [0.0, -FRAC_PI_2, FRAC_PI_2, -FRAC_PI_2, -FRAC_PI_2, 0.0],
     ];
     for q in qs {
-        let t = kinematics::forward(&UR5, &q);
+        let t = UR5.forward(&q);
         let sols = kinematics::inverse(&UR5, &t, q[5]);
         // Generic poses have up to 8 solutions (one of these poses has 6: two branches out of reach).
         assert!(sols.len() >= 6, "{q:?}");
         for s in &sols {
-            let f = kinematics::forward(&UR5, s);
+            let f = UR5.forward(s);
             assert!((f.translation.vector - t.translation.vector).norm() < 1e-9);
             assert!(f.rotation.angle_to(&t.rotation) < 1e-9);
         }
@@ -439,7 +452,7 @@ fn ik_round_trips_and_picks_the_nearest_solution() {
     }
     // Continuity: joints shifted by 2π stay on the seed's side.
     let q = [0.3, -1.2, 1.4, -1.7, -1.5, 3.1];
-    let t = kinematics::forward(&UR5, &q);
+    let t = UR5.forward(&q);
     let n = kinematics::inverse_nearest(&UR5, &t, &[0.3, -1.2, 1.4, -1.7, -1.5, -3.2]).unwrap();
     assert!((n[5] - (3.1 - 2.0 * PI)).abs() < 1e-9);
     // Out of reach.
@@ -453,7 +466,7 @@ async fn initial_pose_and_joints_agree() {
     let mut ctx = rig.client().await;
     let p = rig.sim(|s| s.tcp_pose());
     assert!((p.translation.vector - Vector3::new(0.0, 0.35, 0.40)).norm() < 1e-15);
-    let fk = kinematics::forward(&UR5, &rig.sim(|s| s.joints()));
+    let fk = UR5.forward(&rig.sim(|s| s.joints()));
     assert!((fk.translation.vector - p.translation.vector).norm() < 1e-9);
     assert_eq!(pose_regs(&mut ctx).await, [0, 3500, 4000, 0, 0, 0]);
     let st = rig.sim(|s| s.status());
@@ -530,20 +543,14 @@ async fn angular_overspeed_and_unreachable_pose_stop_the_robot() {
     // for the same TCP speed, and S5 stops it at the last pose within its 180°/s, before S2's
     // edge of reach.
     write(&mut ctx, 128, &block(2, 1, [0.0, 0.3, 0.0], [0.0; 3], 1000, 5000)).await;
-    let mut k = 0;
-    while !rig.sim(|s| s.status()).protective_stop {
-        rig.step(1);
-        k += 1;
-        assert!(k < 3000, "no stop");
-    }
-    let st = rig.sim(|s| s.status());
+    let st = rig.step_until_protective_stop(3000);
     assert!(
         matches!(st.protective_stop_cause, Some(ProtectiveStopCause::JointSpeed(2, w)) if w > PI),
         "{st:?}"
     );
     let (p, q) = rig.sim(|s| (s.tcp_pose(), s.joints()));
     assert!(p.translation.y > 0.6 && p.translation.y < 1.0, "{}", p.translation.y);
-    let fk = kinematics::forward(&UR5, &q);
+    let fk = UR5.forward(&q);
     assert!(
         (fk.translation.vector - p.translation.vector).norm() < 1e-9,
         "joints match the held pose"
@@ -567,13 +574,7 @@ async fn angular_overspeed_and_unreachable_pose_stop_the_robot() {
         at
     });
     write(&mut ctx, 128, &block(3, 1, [0.0, 0.001, 0.0], [0.0; 3], 1000, 5000)).await;
-    let mut k = 0;
-    while !rig.sim(|s| s.status()).protective_stop {
-        rig.step(1);
-        k += 1;
-        assert!(k < 3000, "no stop");
-    }
-    let st = rig.sim(|s| s.status());
+    let st = rig.step_until_protective_stop(3000);
     assert_eq!(st.protective_stop_cause, Some(ProtectiveStopCause::Unreachable), "{st:?}");
     assert!((rig.sim(|s| s.tcp_pose()).translation.y - edge.translation.y).abs() < 1e-3);
 }
