@@ -7,15 +7,20 @@
 # (utime + stime) at the start and the end of the window, summed per thread name, as a share of
 # one core; memory from /proc/<pid>/status (VmRSS at the end, VmHWM the peak).
 #
-# Usage: [CONFIG=file] bench/edge-cpu.sh [SECONDS]   (default config/sim.toml, 20 s; release builds;
-# Zenoh in peer mode on loopback)
+# Usage: [CONFIG=file] [BIN_DIR=dir] bench/edge-cpu.sh [SECONDS]   (default config/sim.toml, 20 s;
+# release builds of this checkout, or the plyfollow and plyfollow-sim binaries in BIN_DIR, e.g. an
+# older build to compare with; Zenoh in peer mode on loopback)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 seconds="${1:-20}"
 config="${CONFIG:-config/sim.toml}"
-cargo build --release --quiet -p plyfollow-sim --bin plyfollow-sim
-cargo build --release --quiet -p plyfollow-io --bin plyfollow
-bin="${CARGO_TARGET_DIR:-target}/release"
+if [ -n "${BIN_DIR:-}" ]; then
+    bin="$BIN_DIR"
+else
+    cargo build --release --quiet -p plyfollow-sim --bin plyfollow-sim
+    cargo build --release --quiet -p plyfollow-io --bin plyfollow
+    bin="${CARGO_TARGET_DIR:-target}/release"
+fi
 out=target/edge-cpu
 rm -rf "$out" && mkdir -p "$out"
 

@@ -8,7 +8,10 @@ Times, on one fixed random input (numpy seed 0, 0.25-2.0 m) after warm-up runs:
     (onnxruntime releases the GIL while it runs).
 Prints min / median / p99 latency in ms and frames/s (1000 / median) as a Markdown table.
 
-Usage: ort_bench.py MODEL_DIR [--runs 50] [--warmup 5] [--json FILE|-]
+With --members-only: each member alone on 1 intra-op thread, nothing else (the pairing
+bench/member-compare.sh alternates with plyfollow's estimator).
+
+Usage: ort_bench.py MODEL_DIR [--runs 50] [--warmup 5] [--json FILE|-] [--members-only]
 """
 import argparse
 import json
@@ -95,6 +98,7 @@ def main() -> int:
     ap.add_argument("--runs", type=int, default=50)
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--json", metavar="FILE", help="also write the results as JSON ('-': stdout)")
+    ap.add_argument("--members-only", action="store_true", help="only each member alone, 1 thread")
     args = ap.parse_args()
 
     card = tomllib.loads((args.model_dir / "model.toml").read_text())
@@ -109,17 +113,21 @@ def main() -> int:
           file=sys.stderr)
 
     rows = []
-    for threads in (1, 2):
+    if args.members_only:
+        for p in paths:
+            s = session(p, 1)
+            rows.append(summarise(f"{p.name} alone, 1 thread", 1, time_serial([s], feed, args.runs, args.warmup)))
+    for threads in (() if args.members_only else (1, 2)):
         s = session(paths[0], threads)
         rows.append(summarise(f"one member, {threads} thread(s)", 1,
                               time_serial([s], feed, args.runs, args.warmup)))
-    for threads, spin in ((2, True), (2, False), (1, True)):
+    for threads, spin in (() if args.members_only else ((2, True), (2, False), (1, True))):
         ss = [session(p, threads, spin) for p in paths]
         label = "" if threads == 1 else (", spinning" if spin else ", no spinning")
         rows.append(summarise(f"{n} members serial, {threads} thread(s) each{label}", n,
                               time_serial(ss, feed, args.runs, args.warmup)))
         del ss
-    if n > 1:
+    if n > 1 and not args.members_only:
         ss = [session(p, 1) for p in paths]
         rows.append(summarise(f"{n} members in {n} Python threads, 1 thread each", n,
                               time_parallel(ss, feed, args.runs, args.warmup)))

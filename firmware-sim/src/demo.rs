@@ -55,8 +55,14 @@ pub struct Summary {
     pub estimate_rate_hz: f64,
     /// Capture → estimate received, ms (the estimator's own latency, plus one Zenoh hop).
     pub estimate_latency_ms: Stats,
-    /// Capture → the first command computed after the estimate arrived, ms.
+    /// Capture → the first command computed after the estimate arrived, ms (the recorder's
+    /// view: command stamps against its own receipt of the estimate).
     pub capture_to_command_ms: Stats,
+    /// The control node's own view over the whole run: from an estimate's arrival to the tick
+    /// that used it (median, max) and from its capture to that tick (median), ms.
+    pub estimate_wait_ms: [f64; 2],
+    /// See `estimate_wait_ms`.
+    pub node_capture_to_command_ms: f64,
     /// Control loop: mean tick period, µs.
     pub loop_period_mean_us: f64,
     /// Control loop: p99 lateness over the whole run (the node's own histogram), µs.
@@ -142,6 +148,8 @@ pub fn summarise(r: &Record, from_s: f64, scenario: &str, estimator: &str, refer
         s.loop_lateness_p99_us = l.lateness_p99_us;
         s.loop_lateness_max_us = l.lateness_max_us;
         s.loop_overruns = l.overruns;
+        s.estimate_wait_ms = [l.estimate_wait_median_us * 1e-3, l.estimate_wait_max_us * 1e-3];
+        s.node_capture_to_command_ms = l.capture_to_command_median_us * 1e-3;
     }
     let ticks: u64 = statuses.iter().map(|x| x.1.period.ticks).sum();
     if ticks > 0 {
@@ -222,6 +230,13 @@ impl Summary {
             "estimates: {:.1} /s · capture→estimate {:.1} ms median, {:.1} p99 · capture→command {:.1} ms median, {:.1} p99",
             self.estimate_rate_hz, e.p50, e.p99, c.p50, c.p99
         );
+        if self.node_capture_to_command_ms > 0.0 {
+            let _ = writeln!(
+                o,
+                "control node: capture→command {:.1} ms median · estimate→command wait {:.2} ms median, {:.2} max",
+                self.node_capture_to_command_ms, self.estimate_wait_ms[0], self.estimate_wait_ms[1]
+            );
+        }
         if self.loop_period_mean_us > 0.0 {
             let _ = writeln!(
                 o,

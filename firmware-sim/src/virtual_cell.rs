@@ -815,6 +815,10 @@ impl VirtualCell {
             }
             self.deliver(d)?;
         }
+        // A new estimate ticks at once and restarts the grid, as the control thread does.
+        if self.control.take_estimate_wake() {
+            self.next_tick_us = now;
+        }
         if self.next_tick_us <= now {
             self.tick()?;
             self.next_tick_us += self.period_us;

@@ -114,6 +114,10 @@ pub struct PerceptionSection {
     pub min_valid_fraction: f64,
     /// `perception/status` messages per second.
     pub status_hz: f64,
+    /// How many ensemble members run at once: 1 runs them one after another on the perception
+    /// thread (the least CPU per frame); more hands each to its own worker thread, at most this
+    /// many at once (a shorter inference when cores are free, more CPU for the hand-offs).
+    pub members_at_once: usize,
 }
 
 impl Default for PerceptionSection {
@@ -125,6 +129,7 @@ impl Default for PerceptionSection {
             mask_max_age_frames: 2,
             min_valid_fraction: 0.2,
             status_hz: 1.0,
+            members_at_once: 1,
         }
     }
 }
@@ -206,6 +211,10 @@ pub struct ControlSection {
     /// Real-time scheduling for the control thread: `SCHED_FIFO` at this priority (1–99; 0 =
     /// normal scheduling). Needs `CAP_SYS_NICE` or an `rtprio` limit; refused is logged.
     pub realtime_priority: u8,
+    /// Tick as soon as a new estimate arrives and restart the tick grid from there (no interval
+    /// longer than the period; about one tick per frame more). Off: estimates wait for the
+    /// next tick of the fixed grid, up to a whole period.
+    pub tick_on_estimate: bool,
 }
 
 impl Default for ControlSection {
@@ -214,6 +223,7 @@ impl Default for ControlSection {
             status_hz: 10.0,
             command_valid_for_ms: 50.0,
             realtime_priority: 50,
+            tick_on_estimate: true,
         }
     }
 }
@@ -280,6 +290,7 @@ impl Loaded {
             status_period: self.control_status_period(),
             command_valid_for: self.command_valid_for(),
             realtime_priority: (r > 0).then_some(r),
+            tick_on_estimate: self.config.control.tick_on_estimate,
             ..crate::control::ControlOptions::default()
         }
     }
@@ -317,6 +328,7 @@ impl Loaded {
             mask_max_age_frames: p.mask_max_age_frames,
             min_valid_fraction: p.min_valid_fraction,
             status_period: self.perception_status_period(),
+            members_at_once: p.members_at_once,
         }
     }
 
@@ -431,6 +443,12 @@ impl Config {
         if !(p.status_hz.is_finite() && p.status_hz > 0.0 && p.status_hz <= 100.0) {
             return Err(invalid("perception.status_hz", format!("{} must be in (0, 100] Hz", p.status_hz)));
         }
+        if !(1..=64).contains(&p.members_at_once) {
+            return Err(invalid(
+                "perception.members_at_once",
+                format!("{} must be in 1..=64 (1: one after another)", p.members_at_once),
+            ));
+        }
         if let Some(cam) = &self.camera {
             crate::ros::topic::check_topic(&cam.topic).map_err(|e| invalid("camera.topic", e.to_string()))?;
             if !cam.camera_info_topic.is_empty() {
@@ -485,6 +503,12 @@ impl Config {
             return Err(invalid(
                 "control.realtime_priority",
                 format!("{} must be in 0..=99 (0: normal scheduling)", c.realtime_priority),
+            ));
+        }
+        if c.tick_on_estimate && self.core.filter.kind == plyfollow_core::FilterKind::Butterworth2 {
+            return Err(invalid(
+                "control.tick_on_estimate",
+                "true needs core.filter.kind = \"first_order\" or \"none\": \"butterworth2\" is designed for the fixed rate, and a tick on each estimate makes one interval per frame shorter".into(),
             ));
         }
         let period_ms = self.core.control_period_us.micros as f64 * 1e-3;
@@ -586,6 +610,9 @@ mod tests {
         assert!(e.contains("control.command_valid_for_ms"), "{e}");
         let e = crate::error_report(&parse("[core]\ncontrol_period_us = 0\n").unwrap_err());
         assert!(e.contains("core.control_period_us"), "{e}");
+        let e = crate::error_report(&parse("[core.filter]\nkind = \"butterworth2\"\n").unwrap_err());
+        assert!(e.contains("control.tick_on_estimate") && e.contains("butterworth2"), "{e}");
+        parse("[control]\ntick_on_estimate = false\n[core.filter]\nkind = \"butterworth2\"\n").unwrap();
     }
 
     #[test]

@@ -5,7 +5,9 @@
 //! against every graph — input name, shape and element type, output shape `[1, 5]` — and builds
 //! one optimised runnable per member for the card's fixed input shape, with its own reusable
 //! state. Estimating runs the members in parallel (one single-threaded worker per member, by
-//! default all at once, which BENCHMARKS.md found faster than two at a time), de-normalises each
+//! default all at once, which BENCHMARKS.md found faster than two at a time) or, with
+//! [`Estimator::set_max_parallel`]`(1)`, one after another on the caller's thread (the perception
+//! node's default: the least CPU per frame, `perception.members_at_once`), de-normalises each
 //! output (`value = output · scale + offset`) and returns the mean and the per-parameter standard
 //! deviation. A single model instead uses tract's multithreaded matrix products on every core. A
 //! NaN or infinite output is an error for that frame, never a value.
@@ -333,6 +335,8 @@ pub struct Estimator {
     workers: Vec<Worker>,
     states: Vec<TypedSimpleState>,
     background: Arc<std::sync::atomic::AtomicBool>,
+    /// How many members may run at once; 1: one after another on the caller's thread.
+    max_parallel: usize,
 }
 
 fn cores() -> usize {
@@ -619,6 +623,7 @@ impl Estimator {
                 });
             }
         }
+        let max_parallel = members.len();
         Ok(Estimator {
             card,
             gate,
@@ -627,6 +632,7 @@ impl Estimator {
             offset,
             members,
             workers,
+            max_parallel,
             background,
             states,
         })
@@ -639,10 +645,18 @@ impl Estimator {
         self.background.store(true, std::sync::atomic::Ordering::Relaxed);
     }
 
-    /// Sets how many members may run at once (default: all of them); at least 1.
+    /// Sets how many members may run at once (default: all of them); at least 1. With 1,
+    /// [`Estimator::estimate`] runs them one after another on the caller's thread: no hand-off
+    /// to the workers, the least CPU per frame (BENCHMARKS.md, "Edge efficiency").
     pub fn set_max_parallel(&mut self, n: usize) {
+        self.max_parallel = n.max(1);
         // No estimate runs while we hold `&mut self`: every member is idle.
-        *self.gate.free.lock().unwrap_or_else(|p| p.into_inner()) = n.max(1);
+        *self.gate.free.lock().unwrap_or_else(|p| p.into_inner()) = self.max_parallel;
+    }
+
+    /// How many members may run at once ([`Estimator::set_max_parallel`]).
+    pub fn max_parallel(&self) -> usize {
+        self.max_parallel
     }
 
     /// The card (absent for a bare ONNX file).
@@ -702,11 +716,12 @@ impl Estimator {
     }
 
     /// Estimates from one preprocessed input (`height · width` metres, row-major), running the
-    /// members in parallel.
+    /// members in parallel, at most [`Estimator::max_parallel`] at once (one after another on
+    /// this thread when that is 1).
     pub fn estimate(&mut self, input: &[f32]) -> Result<EnsembleEstimate, EstimatorError> {
         let started = Instant::now();
         let tensor = self.tensor(input)?;
-        if self.workers.is_empty() {
+        if self.workers.is_empty() || self.max_parallel == 1 {
             return self.estimate_serial_from(tensor, started);
         }
         let shared = tensor;
@@ -730,19 +745,52 @@ impl Estimator {
         Ok(self.combine(raw, started))
     }
 
-    /// Runs member `index` alone on this thread and returns its raw (not de-normalised) output
-    /// (for benchmarks).
-    pub fn run_member(&mut self, index: usize, input: &[f32]) -> Result<[f32; 5], EstimatorError> {
-        let tensor = self.tensor(input)?;
-        let (m, state) = self
-            .members
+    /// Member `index` and its state on this thread.
+    fn member_state(&mut self, index: usize) -> Result<(&Member, &mut TypedSimpleState), EstimatorError> {
+        let n = self.members.len();
+        self.members
             .iter()
             .zip(self.states.iter_mut())
             .nth(index)
             .ok_or_else(|| EstimatorError::Worker {
-                member: format!("member {index} (the model has {})", self.members.len()),
-            })?;
+                member: format!("member {index} (the model has {n})"),
+            })
+    }
+
+    /// Runs member `index` alone on this thread and returns its raw (not de-normalised) output
+    /// (for benchmarks).
+    pub fn run_member(&mut self, index: usize, input: &[f32]) -> Result<[f32; 5], EstimatorError> {
+        let tensor = self.tensor(input)?;
+        let (m, state) = self.member_state(index)?;
         run_member(state, &tensor, &m.path.display().to_string())
+    }
+
+    /// Runs member `index` `runs` times on this thread with every node of its optimised graph
+    /// timed, and returns each node's mean time per run (for `plyfollow bench estimator
+    /// --profile`), slowest first: `(node name, operator, ms)`.
+    pub fn profile_member(&mut self, index: usize, input: &[f32], runs: usize) -> Result<Vec<(String, String, f64)>, EstimatorError> {
+        let tensor = self.tensor(input)?;
+        let (m, state) = self.member_state(index)?;
+        let mut spent: std::collections::BTreeMap<usize, (String, String, f64)> = std::collections::BTreeMap::new();
+        for _ in 0..runs.max(1) {
+            state
+                .run_plan_with_eval(tvec!(TValue::from_const(tensor.clone())), |ctx, op_state, node, inputs| {
+                    let t = Instant::now();
+                    let r = tract_onnx::tract_core::plan::eval(ctx, op_state, node, inputs);
+                    let e = spent
+                        .entry(node.id)
+                        .or_insert_with(|| (node.name.clone(), node.op().name().into_owned(), 0.0));
+                    e.2 += t.elapsed().as_secs_f64() * 1e3;
+                    r
+                })
+                .map_err(|source| EstimatorError::Run {
+                    member: m.path.display().to_string(),
+                    source,
+                })?;
+        }
+        let mut rows: Vec<_> = spent.into_values().map(|(n, op, ms)| (n, op, ms / runs.max(1) as f64)).collect();
+        rows.sort_by(|a, b| b.2.total_cmp(&a.2));
+        Ok(rows)
     }
 
     /// Estimates running the members one after the other on this thread (for comparisons).

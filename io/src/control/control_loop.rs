@@ -55,6 +55,8 @@ pub struct ControlLoop {
     overruns: u64,
     /// The latest `now` handed to the core.
     handled: Instant,
+    /// The newest estimate drained for the tick under way: its arrival and its capture.
+    drained_estimate: Option<(Instant, Instant)>,
 }
 
 impl ControlLoop {
@@ -105,6 +107,9 @@ impl ControlLoop {
             muted: AtomicBool::new(false),
             final_seq: AtomicU64::new(0),
             last_status: Mutex::new(None),
+            tick_on_estimate: o.tick_on_estimate,
+            estimate_pending: AtomicBool::new(false),
+            control_thread: std::sync::OnceLock::new(),
         });
         let lp = ControlLoop {
             core,
@@ -126,6 +131,7 @@ impl ControlLoop {
             last: None,
             overruns: 0,
             handled: Instant::ZERO,
+            drained_estimate: None,
         };
         Ok((lp, LoopPorts { shared }))
     }
@@ -154,11 +160,13 @@ impl ControlLoop {
     /// run.
     pub fn run(&mut self) -> LoopStats {
         let period = StdDuration::from_micros(self.period_us);
+        let _ = self.shared.control_thread.set(std::thread::current());
         let mut deadline = std::time::Instant::now();
         let mut prev_wake: Option<std::time::Instant> = None;
         while !self.shared.stop.load(Ordering::Acquire) {
-            sleep_until(deadline, self.spin);
+            let early = self.wait_until(deadline);
             let wake = std::time::Instant::now();
+            // An early tick is not late, unless the deadline passed too (counted as usual).
             let late = wake.saturating_duration_since(deadline);
             if late >= period {
                 let missed = (late.as_micros() / period.as_micros()) as u64;
@@ -178,12 +186,40 @@ impl ControlLoop {
             self.window.record_work(work_us);
             self.totals.record_work(work_us);
             prev_wake = Some(wake);
-            deadline += period;
+            // A tick for a new estimate restarts the grid from it: no interval exceeds the period.
+            deadline = if early { wake + period } else { deadline + period };
         }
         let now = self.clock.now();
         self.finish(now);
         self.maybe_close_window(Instant::from_micros(u64::MAX));
         self.totals.stats(self.overruns)
+    }
+
+    /// Whether a new estimate asks for a tick before the next deadline
+    /// ([`ControlOptions::tick_on_estimate`]), clearing the request: a loop in virtual time asks
+    /// after delivering its inputs and ticks at once when it is `true`.
+    pub fn take_estimate_wake(&self) -> bool {
+        self.shared.tick_on_estimate && self.shared.estimate_pending.swap(false, Ordering::AcqRel)
+    }
+
+    /// Sleeps (parks) until `spin` before `deadline`, then yields until it; returns `true` early
+    /// when a new estimate asks for a tick.
+    fn wait_until(&self, deadline: std::time::Instant) -> bool {
+        loop {
+            if self.take_estimate_wake() {
+                return true;
+            }
+            let now = std::time::Instant::now();
+            let Some(left) = deadline.checked_duration_since(now).filter(|l| !l.is_zero()) else {
+                return false;
+            };
+            if left > self.spin {
+                // Woken early by an estimate's unpark (or spuriously): the loop checks again.
+                std::thread::park_timeout(left - self.spin);
+            } else {
+                std::thread::yield_now();
+            }
+        }
     }
 
     /// Pushes the final zero [`CommandMode::Stop`] command and marks the loop done.
@@ -218,6 +254,8 @@ impl ControlLoop {
     /// operator command that arrived before a robot state drained in the same tick does not see
     /// that state as stamped in its future.
     fn drain(&mut self, cap: Instant) {
+        // Before the queue is read: an estimate pushed after this point asks for its own tick.
+        self.shared.estimate_pending.store(false, Ordering::Release);
         let c = &self.shared.counters;
         let mut t = self.handled;
         let mut at = |a: Instant| {
@@ -230,6 +268,7 @@ impl ControlLoop {
             self.window.robot_states += 1;
         }
         while let Some(a) = self.shared.estimates.pop() {
+            self.drained_estimate = Some((a.at, a.input.captured));
             self.core.handle_estimate(at(a.at), a.input);
             bump(&c.estimates);
             self.window.estimates += 1;
@@ -243,6 +282,12 @@ impl ControlLoop {
 
     fn step(&mut self, now: Instant) -> TwistCommand {
         self.handled = self.handled.max(now);
+        if let Some((arrived, captured)) = self.drained_estimate.take() {
+            let wait = now.saturating_duration_since(arrived).micros;
+            let since_capture = now.saturating_duration_since(captured).micros;
+            self.window.record_estimate(wait, since_capture);
+            self.totals.record_estimate(wait, since_capture);
+        }
         let out = self.core.handle_tick(now);
         self.seq += 1;
         let stopped = matches!(out.mode, Mode::Disabled | Mode::Fault) && out.command.is_zero();
@@ -311,21 +356,6 @@ impl ControlLoop {
             if offset.abs_diff(self.wall_offset_us) > 1_000 {
                 self.wall_offset_us = offset;
             }
-        }
-    }
-}
-
-/// Sleeps until `spin` before `deadline`, then yields until it.
-fn sleep_until(deadline: std::time::Instant, spin: StdDuration) {
-    loop {
-        let now = std::time::Instant::now();
-        let Some(left) = deadline.checked_duration_since(now).filter(|l| !l.is_zero()) else {
-            return;
-        };
-        if left > spin {
-            std::thread::sleep(left - spin);
-        } else {
-            std::thread::yield_now();
         }
     }
 }

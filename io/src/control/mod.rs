@@ -10,7 +10,7 @@
 //!   messages are counted and logged at most once a second per input; nothing panics.
 //! - **The control thread** (`plyfollow-control`, a plain OS thread, not a tokio task) runs
 //!   [`ControlLoop::run`]: absolute deadlines `start + k · period`, so timing errors never
-//!   accumulate. Each tick drains the queues into the core (robot states first, so the pose
+//!   accumulate, except where a new estimate restarts the grid (below). Each tick drains the queues into the core (robot states first, so the pose
 //!   history covers the estimates; operator commands last), reads the clock, calls
 //!   [`Controller::handle_tick`](plyfollow_core::Controller::handle_tick), and pushes the [`TwistCommand`] and the core's events into
 //!   outbound queues. It keeps the loop's timing statistics in fixed-size storage and hands a
@@ -38,6 +38,17 @@
 //!   immaterial to a 125 Hz loop whose commands are valid for 50 ms, while a spin takes CPU from
 //!   the perception node's inference on the same cores: the default is zero (only sleep). A
 //!   pinned core on a real-time kernel may favour a margin.
+//! - **A tick on each new estimate** ([`ControlOptions::tick_on_estimate`], on by default). The
+//!   estimate callback wakes the control thread, which ticks at once and restarts its grid
+//!   from that tick (`wake + k · period`). The 30 frames/s camera and the 125 Hz grid are not
+//!   commensurate, so on the fixed grid an estimate waited up to a whole period (4 ms on
+//!   average) for the tick that used it; now it waits for a thread wake-up. No interval between
+//!   ticks gets longer than the period, so every timing bound of the core (the watchdogs, the
+//!   stop times, the braking distances that assume at most two periods between ticks) holds as
+//!   before; one interval per estimate gets shorter, and the core limits each tick's change
+//!   by its measured interval. The cost: one tick per frame more than 125/s (about 150/s at
+//!   30 frames/s), each a command to the bridge. A filter that assumes the fixed rate
+//!   (`butterworth2`) is refused with it (`crate::config`).
 //! - **Robot state.** A message whose `link` is not `connected` is never handed to the core
 //!   (counted in `robot_states_link_down`), so the core's robot-state watchdog faults
 //!   (`RobotStateTimeout`, code 105). `running` is UR robot mode 7; the follower program's status
@@ -96,6 +107,9 @@ pub struct ControlOptions {
     /// thread; refused without the privilege, which is logged (default `None`: normal
     /// scheduling).
     pub realtime_priority: Option<u8>,
+    /// Run a tick as soon as a new estimate arrives and restart the tick grid from it, instead
+    /// of leaving the estimate queued until the next deadline (see the module docs).
+    pub tick_on_estimate: bool,
     /// The session stamped on every command ([`TwistCommand::session`]);
     /// [`ControlNode::start`] sets it to its Zenoh session's id.
     pub session: SessionId,
@@ -113,6 +127,7 @@ impl Default for ControlOptions {
             event_capacity: 128,
             spin: StdDuration::ZERO,
             realtime_priority: None,
+            tick_on_estimate: true,
             session: SessionId::default(),
         }
     }
@@ -231,6 +246,25 @@ mod tests {
     }
 
     #[test]
+    fn estimate_waits_and_capture_times_are_medians_and_maxima() {
+        let mut w = Window::new(Instant::ZERO);
+        let mut t = Totals::new();
+        for i in 1..=5u64 {
+            w.record_estimate(100 * i, 40_000 + 1_000 * i);
+            t.record_estimate(100 * i, 40_000 + 1_000 * i);
+        }
+        let (ws, ts) = (w.stats(0), t.stats(0));
+        assert_eq!(ws, ts);
+        assert_eq!(ws.estimate_ticks, 5);
+        assert_eq!((ws.estimate_wait_median_us, ws.estimate_wait_max_us), (300.0, 500.0));
+        assert_eq!(ws.capture_to_command_median_us, 43_000.0);
+        // Past the capture histogram (200 ms), the median reads as the largest value.
+        let mut t = Totals::new();
+        t.record_estimate(0, 300_000);
+        assert_eq!(t.stats(0).capture_to_command_median_us, 300_000.0);
+    }
+
+    #[test]
     fn window_and_total_statistics_use_nearest_rank() {
         let mut w = Window::new(Instant::ZERO);
         let mut t = Totals::new();
@@ -253,6 +287,33 @@ mod tests {
         let mut t = Totals::new();
         t.record(None, 50_000);
         assert_eq!(t.stats(0).lateness_p99_us, 50_000.0);
+    }
+
+    #[test]
+    fn a_queued_estimate_asks_for_one_tick_and_a_tick_clears_the_request() {
+        let est = plyfollow_core::Estimate {
+            captured: Instant::from_secs(1),
+            value: Deformation::default(),
+            spread: Default::default(),
+        };
+        let (mut lp, ports) = ControlLoop::new(Params::default(), &ControlOptions::default()).unwrap();
+        assert!(!lp.take_estimate_wake());
+        assert!(ports.push_estimate(Instant::from_secs(2), est));
+        assert!(lp.take_estimate_wake());
+        assert!(!lp.take_estimate_wake(), "one request per estimate");
+        // A tick that drains the estimate answers its request too.
+        assert!(ports.push_estimate(Instant::from_secs(2), est));
+        lp.run_once(Instant::from_secs(2));
+        assert!(!lp.take_estimate_wake());
+        let stats = lp.controller().stats();
+        assert_eq!(stats.ticks, 1);
+        let off = ControlOptions {
+            tick_on_estimate: false,
+            ..ControlOptions::default()
+        };
+        let (lp, ports) = ControlLoop::new(Params::default(), &off).unwrap();
+        assert!(ports.push_estimate(Instant::from_secs(2), est));
+        assert!(!lp.take_estimate_wake(), "off: estimates wait for the grid");
     }
 
     #[test]

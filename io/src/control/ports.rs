@@ -2,7 +2,8 @@
 //! and the counters both sides bump.
 
 use std::sync::atomic::{AtomicBool, AtomicI64, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, OnceLock};
+use std::thread::Thread;
 
 use crossbeam_queue::ArrayQueue;
 use plyfollow_core::{Event, Instant, Operator};
@@ -90,6 +91,12 @@ pub(super) struct Shared {
     pub(super) muted: AtomicBool,
     pub(super) final_seq: AtomicU64,
     pub(super) last_status: Mutex<Option<ControlStatus>>,
+    /// [`super::ControlOptions::tick_on_estimate`].
+    pub(super) tick_on_estimate: bool,
+    /// A new estimate was queued since the last tick began draining.
+    pub(super) estimate_pending: AtomicBool,
+    /// The thread running the loop at its own pace, woken for a new estimate.
+    pub(super) control_thread: OnceLock<Thread>,
 }
 
 /// The edge's side of the loop's queues: push inputs in, pop outputs (what the Zenoh callbacks
@@ -101,9 +108,18 @@ pub struct LoopPorts {
 
 impl LoopPorts {
     /// Queues an estimate that arrived at `at`. Returns `false` when the queue was full and its
-    /// oldest estimate was dropped (counted in `input_overflow`).
+    /// oldest estimate was dropped (counted in `input_overflow`). With
+    /// [`super::ControlOptions::tick_on_estimate`] it also wakes the loop for a tick.
     pub fn push_estimate(&self, at: Instant, estimate: plyfollow_core::Estimate) -> bool {
-        self.forced(self.shared.estimates.force_push(Arrived { at, input: estimate }).is_none())
+        let queued = self.forced(self.shared.estimates.force_push(Arrived { at, input: estimate }).is_none());
+        if self.shared.tick_on_estimate {
+            // After the push: a tick that sees the flag finds the estimate queued.
+            self.shared.estimate_pending.store(true, Ordering::Release);
+            if let Some(t) = self.shared.control_thread.get() {
+                t.unpark();
+            }
+        }
+        queued
     }
 
     /// Queues a robot state that arrived at `at`; as [`LoopPorts::push_estimate`].

@@ -6,8 +6,16 @@ use plyfollow_core::Instant;
 use super::WINDOW_SAMPLES;
 use crate::msg::control::LoopStats;
 
-/// Buckets (1 µs each) of the whole-run lateness histogram; later ticks land in the last one.
+/// Buckets of each whole-run histogram (lateness and estimate wait 1 µs each, capture → tick
+/// [`CAPTURE_BUCKET_US`] each); later values land in the last one.
 pub(super) const HISTOGRAM_BUCKETS: usize = 20_000;
+
+/// The capture → tick histogram's bucket width, µs (20 000 buckets: 200 ms).
+const CAPTURE_BUCKET_US: u64 = 10;
+
+/// Estimate timings kept per status window for its medians (a 10 Hz window holds about three
+/// estimates at 30 frames/s).
+const ESTIMATE_SAMPLES: usize = 64;
 
 /// What both the window and the whole run accumulate per tick: counts, sums and extremes.
 /// `Copy` and a few words, so a reset is one assignment.
@@ -21,6 +29,8 @@ pub(super) struct Accumulator {
     late_sum_us: u64,
     late_max_us: u64,
     work_max_us: u64,
+    estimate_ticks: u64,
+    wait_max_us: u64,
 }
 
 impl Accumulator {
@@ -33,6 +43,8 @@ impl Accumulator {
         late_sum_us: 0,
         late_max_us: 0,
         work_max_us: 0,
+        estimate_ticks: 0,
+        wait_max_us: 0,
     };
 
     fn record(&mut self, period_us: Option<u64>, late_us: u64) {
@@ -47,7 +59,12 @@ impl Accumulator {
         self.late_max_us = self.late_max_us.max(late_us);
     }
 
-    fn stats(&self, late_p99: f64, overruns: u64) -> LoopStats {
+    fn record_estimate(&mut self, wait_us: u64) {
+        self.estimate_ticks += 1;
+        self.wait_max_us = self.wait_max_us.max(wait_us);
+    }
+
+    fn stats(&self, late_p99: f64, overruns: u64, medians: EstimateMedians) -> LoopStats {
         let mean = |sum: u64, n: u64| if n == 0 { 0.0 } else { sum as f64 / n as f64 };
         LoopStats {
             ticks: self.ticks,
@@ -59,7 +76,79 @@ impl Accumulator {
             lateness_max_us: self.late_max_us as f64,
             overruns,
             work_max_us: self.work_max_us as f64,
+            estimate_ticks: self.estimate_ticks,
+            estimate_wait_median_us: medians.wait_us,
+            estimate_wait_max_us: self.wait_max_us as f64,
+            capture_to_command_median_us: medians.capture_us,
         }
+    }
+}
+
+/// The medians of a window's or a run's estimate timings, µs (zero without an estimate).
+#[derive(Clone, Copy, Default)]
+pub(super) struct EstimateMedians {
+    wait_us: f64,
+    capture_us: f64,
+}
+
+/// Nearest-rank index of quantile `q` among `n > 0` sorted values.
+fn rank(q: f64, n: u64) -> u64 {
+    ((q * n as f64).ceil() as u64).clamp(1, n) - 1
+}
+
+/// The nearest-rank `q` quantile of the first `n` entries of a ring (reordered in place).
+fn ring_quantile(ring: &mut [u32], n: u64, q: f64) -> f64 {
+    let n = (n as usize).min(ring.len());
+    if n == 0 {
+        return 0.0;
+    }
+    f64::from(*ring[..n].select_nth_unstable(rank(q, n as u64) as usize).1)
+}
+
+/// A histogram of µs values in fixed buckets, allocated once; values past the last bucket land
+/// in it and read as the largest value seen.
+struct Histogram {
+    counts: Box<[u32]>,
+    bucket_us: u64,
+    n: u64,
+    max_us: u64,
+}
+
+impl Histogram {
+    fn new(buckets: usize, bucket_us: u64) -> Histogram {
+        Histogram {
+            counts: vec![0; buckets].into_boxed_slice(),
+            bucket_us,
+            n: 0,
+            max_us: 0,
+        }
+    }
+
+    fn record(&mut self, us: u64) {
+        let b = ((us / self.bucket_us) as usize).min(self.counts.len() - 1);
+        self.counts[b] = self.counts[b].saturating_add(1);
+        self.n += 1;
+        self.max_us = self.max_us.max(us);
+    }
+
+    /// The nearest-rank `q` quantile, to the bucket's lower edge; 0 when empty.
+    fn quantile(&self, q: f64) -> f64 {
+        if self.n == 0 {
+            return 0.0;
+        }
+        let want = rank(q, self.n) + 1;
+        let mut seen = 0u64;
+        for (b, count) in self.counts.iter().enumerate() {
+            seen += u64::from(*count);
+            if seen >= want {
+                return if b == self.counts.len() - 1 {
+                    self.max_us as f64
+                } else {
+                    (b as u64 * self.bucket_us) as f64
+                };
+            }
+        }
+        self.max_us as f64
     }
 }
 
@@ -69,6 +158,10 @@ pub(super) struct Window {
     acc: Accumulator,
     /// The last [`WINDOW_SAMPLES`] latenesses (µs), a ring indexed by the tick count.
     late: [u32; WINDOW_SAMPLES],
+    /// The last [`ESTIMATE_SAMPLES`] estimate waits and capture → tick times (µs) of the
+    /// window, rings indexed by the estimate-tick count.
+    wait: [u32; ESTIMATE_SAMPLES],
+    capture: [u32; ESTIMATE_SAMPLES],
     pub(super) estimates: u64,
     pub(super) robot_states: u64,
 }
@@ -79,6 +172,8 @@ impl Window {
             start,
             acc: Accumulator::EMPTY,
             late: [0; WINDOW_SAMPLES],
+            wait: [0; ESTIMATE_SAMPLES],
+            capture: [0; ESTIMATE_SAMPLES],
             estimates: 0,
             robot_states: 0,
         }
@@ -103,61 +198,63 @@ impl Window {
         self.acc.work_max_us = self.acc.work_max_us.max(work_us);
     }
 
+    /// A tick that used a new estimate: its wait since arrival and its time since capture.
+    pub(super) fn record_estimate(&mut self, wait_us: u64, capture_us: u64) {
+        let i = (self.acc.estimate_ticks % ESTIMATE_SAMPLES as u64) as usize;
+        self.wait[i] = wait_us.min(u64::from(u32::MAX)) as u32;
+        self.capture[i] = capture_us.min(u64::from(u32::MAX)) as u32;
+        self.acc.record_estimate(wait_us);
+    }
+
     pub(super) fn stats(&mut self, overruns: u64) -> LoopStats {
-        let n = (self.acc.ticks as usize).min(WINDOW_SAMPLES);
-        let p99 = if n == 0 {
-            0.0
-        } else {
-            let rank = ((0.99 * n as f64).ceil() as usize).clamp(1, n) - 1;
-            f64::from(*self.late[..n].select_nth_unstable(rank).1)
+        let p99 = ring_quantile(&mut self.late, self.acc.ticks, 0.99);
+        let medians = EstimateMedians {
+            wait_us: ring_quantile(&mut self.wait, self.acc.estimate_ticks, 0.5),
+            capture_us: ring_quantile(&mut self.capture, self.acc.estimate_ticks, 0.5),
         };
-        self.acc.stats(p99, overruns)
+        self.acc.stats(p99, overruns, medians)
     }
 }
 
-/// Timing of the whole run: a lateness histogram allocated once, at construction.
+/// Timing of the whole run: histograms allocated once, at construction.
 pub(super) struct Totals {
     acc: Accumulator,
-    histogram: Box<[u32]>,
+    late: Histogram,
+    wait: Histogram,
+    capture: Histogram,
 }
 
 impl Totals {
     pub(super) fn new() -> Totals {
         Totals {
             acc: Accumulator::EMPTY,
-            histogram: vec![0; HISTOGRAM_BUCKETS].into_boxed_slice(),
+            late: Histogram::new(HISTOGRAM_BUCKETS, 1),
+            wait: Histogram::new(HISTOGRAM_BUCKETS, 1),
+            capture: Histogram::new(HISTOGRAM_BUCKETS, CAPTURE_BUCKET_US),
         }
     }
 
     pub(super) fn record(&mut self, period_us: Option<u64>, late_us: u64) {
         self.acc.record(period_us, late_us);
-        let b = (late_us as usize).min(HISTOGRAM_BUCKETS - 1);
-        self.histogram[b] = self.histogram[b].saturating_add(1);
+        self.late.record(late_us);
     }
 
     pub(super) fn record_work(&mut self, work_us: u64) {
         self.acc.work_max_us = self.acc.work_max_us.max(work_us);
     }
 
+    /// As [`Window::record_estimate`].
+    pub(super) fn record_estimate(&mut self, wait_us: u64, capture_us: u64) {
+        self.acc.record_estimate(wait_us);
+        self.wait.record(wait_us);
+        self.capture.record(capture_us);
+    }
+
     pub(super) fn stats(&self, overruns: u64) -> LoopStats {
-        let ticks = self.acc.ticks;
-        let mut p99 = 0.0;
-        if ticks > 0 {
-            let rank = ((0.99 * ticks as f64).ceil() as u64).clamp(1, ticks);
-            let mut seen = 0u64;
-            for (us, count) in self.histogram.iter().enumerate() {
-                seen += u64::from(*count);
-                if seen >= rank {
-                    // The last bucket holds every later tick: its value is the largest lateness.
-                    p99 = if us == HISTOGRAM_BUCKETS - 1 {
-                        self.acc.late_max_us as f64
-                    } else {
-                        us as f64
-                    };
-                    break;
-                }
-            }
-        }
-        self.acc.stats(p99, overruns)
+        let medians = EstimateMedians {
+            wait_us: self.wait.quantile(0.5),
+            capture_us: self.capture.quantile(0.5),
+        };
+        self.acc.stats(self.late.quantile(0.99), overruns, medians)
     }
 }

@@ -102,6 +102,21 @@ pub struct LoopStats {
     pub overruns: u64,
     /// Longest time the core's work of one tick took (inputs, tick, events), µs.
     pub work_max_us: f64,
+    /// Ticks that handed the core a new estimate.
+    #[serde(default)]
+    pub estimate_ticks: u64,
+    /// Median wait from a new estimate's arrival at the node to the start of the tick that used
+    /// it (nearest rank; the newest estimate of each such tick), µs.
+    #[serde(default)]
+    pub estimate_wait_median_us: f64,
+    /// Longest such wait, µs.
+    #[serde(default)]
+    pub estimate_wait_max_us: f64,
+    /// Median time from a used estimate's depth capture to the start of the tick that used it
+    /// (the capture stamp mapped onto the node's clock), µs: capture → command, as the node
+    /// sees it.
+    #[serde(default)]
+    pub capture_to_command_median_us: f64,
 }
 
 /// Counters since the control node started.

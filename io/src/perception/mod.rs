@@ -50,6 +50,9 @@ pub struct PerceptionOptions {
     pub min_valid_fraction: f64,
     /// How often `perception/status` is published.
     pub status_period: Duration,
+    /// How many ensemble members run at once ([`crate::estimator::Estimator::set_max_parallel`]; 1: one after
+    /// another on the node's thread).
+    pub members_at_once: usize,
 }
 
 impl Default for PerceptionOptions {
@@ -61,6 +64,7 @@ impl Default for PerceptionOptions {
             mask_max_age_frames: 2,
             min_valid_fraction: 0.2,
             status_period: Duration::from_secs(1),
+            members_at_once: 1,
         }
     }
 }
@@ -126,12 +130,13 @@ impl PerceptionNode {
     pub async fn start(
         session: &zenoh::Session,
         keys: &Keys,
-        estimator: Estimator,
+        mut estimator: Estimator,
         options: PerceptionOptions,
     ) -> Result<PerceptionNode, PerceptionError> {
         let clock = Clock::new();
         let model = estimator.card().map_or_else(|| "bare ONNX model".to_owned(), |c| c.name.clone());
         let use_mask = options.use_mask;
+        let members_at_once = options.members_at_once;
         let machine = Perception::new(options, model.clone(), estimator.members(), estimator.input_shape(), clock.now())?;
         let declare_err = |what: &str| {
             let what = what.to_owned();
@@ -202,6 +207,7 @@ impl PerceptionNode {
             keys.camera_depth()
         );
         estimator.run_in_background();
+        estimator.set_max_parallel(members_at_once);
         let mut worker = Worker {
             shared: shared.clone(),
             clock,

@@ -280,6 +280,48 @@ fn every_bad_input_is_an_error_naming_the_file_and_good_inputs_still_give_estima
 }
 
 #[test]
+fn bench_estimator_profile_times_every_operator_of_the_first_member() {
+    let model = fixtures().join("ensemble");
+    let o = plyfollow(&[
+        "bench",
+        "estimator",
+        "--model",
+        p(&model),
+        "--runs",
+        "3",
+        "--warmup",
+        "1",
+        "--profile",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out = stdout(&o);
+    assert!(out.starts_with("first member, 3 runs: "), "{out}");
+    let rows: Vec<&str> = out
+        .lines()
+        .filter(|l| l.starts_with("| ") && !l.starts_with("| node") && !l.starts_with("| ---"))
+        .collect();
+    assert!(!rows.is_empty(), "{out}");
+    // Slowest first, shares that add up to the whole.
+    let ms: Vec<f64> = rows.iter().map(|r| r.split('|').nth(3).unwrap().trim().parse().unwrap()).collect();
+    assert!(ms.windows(2).all(|w| w[0] >= w[1]), "{out}");
+    let share: f64 = rows
+        .iter()
+        .map(|r| {
+            r.split('|')
+                .nth(4)
+                .unwrap()
+                .trim()
+                .trim_end_matches('%')
+                .trim()
+                .parse::<f64>()
+                .unwrap()
+        })
+        .sum();
+    // Each share is rounded to 0.1 %.
+    assert!((share - 100.0).abs() <= 0.05 * rows.len() as f64 + 1e-6, "{share} {out}");
+}
+
+#[test]
 fn bench_estimator_reports_every_member_and_the_ensemble() {
     let o = plyfollow(&[
         "bench",
@@ -317,6 +359,8 @@ fn bench_estimator_reports_every_member_and_the_ensemble() {
             row["p99_ms"].as_f64().unwrap(),
         );
         assert!(min > 0.0 && min <= med && med <= p99, "{row}");
+        // The process's CPU per run.
+        assert!(row["cpu_ms"].as_f64().is_some_and(|c| c > 0.0), "{row}");
     }
     let o = plyfollow(&["bench", "estimator", "--model", p(&fixtures().join("single")), "--runs", "2"]);
     assert!(o.status.success(), "{}", stderr(&o));

@@ -422,3 +422,87 @@ async fn an_operator_stop_faults_108_and_zeroes_the_command() {
     r.check_limits();
     r.finish().await;
 }
+
+/// A new estimate is used by a tick at its arrival, not at the next deadline, and the grid
+/// restarts from that tick (no interval between ticks longer than the period). A 1 s period puts
+/// the next deadline far from the estimate: only a stall of most of a second could hide the
+/// early tick.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_new_estimate_ticks_at_once_and_restarts_the_grid() {
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let node_session = ZenohArgs::listen_on(&endpoint).open().await.unwrap();
+    let test = ZenohArgs::connect_to(&endpoint).open().await.unwrap();
+    let keys = Keys::for_cell("ctl-tick-on-estimate").unwrap();
+    let mut params = params();
+    let period = Duration::from_secs(1);
+    params.control_period_us = plyfollow_core::Duration::from_micros(period.as_micros() as u64);
+    let options = ControlOptions {
+        tick_on_estimate: true,
+        ..ControlOptions::default()
+    };
+    assert!(options.tick_on_estimate, "the default");
+    let commands = Arc::new(Mutex::new(Vec::<(Instant, TwistCommand)>::new()));
+    let c = commands.clone();
+    let _sub = test
+        .declare_subscriber(keys.control_command())
+        .callback(move |s| {
+            let cmd: TwistCommand = serde_json::from_slice(&s.payload().to_bytes()).unwrap();
+            c.lock().unwrap().push((Instant::now(), cmd));
+        })
+        .await
+        .unwrap();
+    let node = ControlNode::start(&node_session, &keys, params, options).await.unwrap();
+    let count = || commands.lock().unwrap().len();
+    let started = Instant::now();
+    while count() < 2 {
+        assert!(started.elapsed() < PATIENCE, "no commands from the node");
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    // A tenth of a period after a tick of the grid, one estimate.
+    let before = count();
+    tokio::time::sleep(period / 10).await;
+    let est_pub = test.declare_publisher(keys.perception_estimate()).await.unwrap();
+    let msg = Estimate {
+        seq: 1,
+        frame_seq: 1,
+        captured_stamp_us: wall_us() - 30_000,
+        value: Deformation::new(0.0, 0.6, 0.0, 0.0, 0.0),
+        spread: PerAxis::default(),
+        members: vec![],
+        preprocess_us: 0,
+        inference_us: 0,
+        valid_fraction: 1.0,
+    };
+    est_pub.put(serde_json::to_vec(&msg).unwrap()).await.unwrap();
+    // The tick after the estimate's, a whole period later.
+    while count() < before + 2 {
+        assert!(started.elapsed() < PATIENCE, "no commands after the estimate");
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    let report = node.stop();
+    let cmds = commands.lock().unwrap().clone();
+    let stamp = |i: usize| Duration::from_micros(cmds[i].1.stamp_us);
+    let (grid, early, next) = (before - 1, before, before + 1);
+    assert!(
+        stamp(early) - stamp(grid) < period * 9 / 10,
+        "the estimate's tick came {:?} after the grid's, not early",
+        stamp(early) - stamp(grid)
+    );
+    assert!(
+        stamp(next) - stamp(early) >= period - Duration::from_millis(1),
+        "the grid restarts from the estimate's tick: the next came {:?} after it",
+        stamp(next) - stamp(early)
+    );
+    let stats = report.loop_stats;
+    assert_eq!(stats.estimate_ticks, 1, "{stats:?}");
+    assert!(
+        stats.estimate_wait_max_us < (period.as_micros() as f64) * 0.8,
+        "the estimate waited {} us for its tick",
+        stats.estimate_wait_max_us
+    );
+    assert!(
+        stats.capture_to_command_median_us >= 30_000.0,
+        "captured 30 ms before it was published: {}",
+        stats.capture_to_command_median_us
+    );
+}

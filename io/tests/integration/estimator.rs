@@ -51,6 +51,12 @@ fn an_ensemble_returns_the_mean_and_the_spread_and_parallel_equals_serial() {
     let ser = e.estimate_serial(&input(mean as f32)).unwrap();
     assert_eq!(par.value, ser.value);
     assert_eq!(par.spread, ser.spread);
+    // One at a time (the perception node's default) runs them on this thread: the same answer.
+    e.set_max_parallel(1);
+    assert_eq!(e.max_parallel(), 1);
+    let one = e.estimate(&input(mean as f32)).unwrap();
+    assert_eq!((one.value, one.spread), (par.value, par.spread));
+    e.set_max_parallel(3);
     // Many frames in a row through the workers stay in order.
     for k in 0..20 {
         let m = 0.5 + k as f32 * 0.0625;

@@ -31,6 +31,10 @@ pub struct EstimatorArgs {
     /// Print the results as JSON instead of a table.
     #[arg(long)]
     json: bool,
+    /// Instead: time every operator of the first member's optimised graph over the runs and
+    /// print them, slowest first (with --json: as JSON).
+    #[arg(long)]
+    profile: bool,
 }
 
 #[derive(Debug, Serialize)]
@@ -40,6 +44,9 @@ struct Row {
     median_ms: f64,
     p99_ms: f64,
     frames_per_s: f64,
+    /// CPU time of the whole process (every thread) per timed run, ms; `None` where the
+    /// operating system does not say.
+    cpu_ms: Option<f64>,
 }
 
 #[derive(Debug, Serialize)]
@@ -79,6 +86,32 @@ fn estimator(args: EstimatorArgs) -> anyhow::Result<ExitCode> {
     let mut est = args.model.load()?;
     let shape = est.input_shape();
     let x = input(shape);
+    if args.profile {
+        for _ in 0..args.warmup {
+            est.run_member(0, &x).context("warm-up run")?;
+        }
+        let rows = est.profile_member(0, &x, args.runs).context("profiling the first member")?;
+        let total: f64 = rows.iter().map(|r| r.2).sum();
+        if args.json {
+            let ops: Vec<_> = rows
+                .iter()
+                .map(|(node, op, ms)| serde_json::json!({"node": node, "operator": op, "ms": ms}))
+                .collect();
+            println!(
+                "{}",
+                serde_json::to_string_pretty(&serde_json::json!({"runs": args.runs, "total_ms": total, "operators": ops}))?
+            );
+            return Ok(ExitCode::SUCCESS);
+        }
+        println!("first member, {} runs: {total:.3} ms per run in its operators", args.runs);
+        println!();
+        println!("| node | operator | ms per run | share |");
+        println!("| --- | --- | ---: | ---: |");
+        for (name, op, ms) in &rows {
+            println!("| {name} | {op} | {ms:.4} | {:.1} % |", 100.0 * ms / total.max(f64::MIN_POSITIVE));
+        }
+        return Ok(ExitCode::SUCCESS);
+    }
     let n = est.members();
     let names: Vec<String> = est
         .member_paths()
@@ -107,7 +140,11 @@ fn estimator(args: EstimatorArgs) -> anyhow::Result<ExitCode> {
     for (name, case) in &cases {
         bar.set_message(name.clone());
         let mut times = Vec::with_capacity(args.runs);
+        let mut cpu_start = None;
         for k in 0..args.warmup + args.runs {
+            if k == args.warmup {
+                cpu_start = process_cpu_ns();
+            }
             let t = Instant::now();
             match case {
                 Case::Member(i) => est.run_member(*i, &x).map(|_| ()),
@@ -123,6 +160,9 @@ fn estimator(args: EstimatorArgs) -> anyhow::Result<ExitCode> {
             }
             bar.inc(1);
         }
+        let cpu_ms = cpu_start
+            .zip(process_cpu_ns())
+            .map(|(a, b)| b.saturating_sub(a) as f64 * 1e-6 / args.runs as f64);
         let min = times.iter().copied().fold(f64::INFINITY, f64::min);
         let s = Stats::of(&mut times);
         rows.push(Row {
@@ -131,6 +171,7 @@ fn estimator(args: EstimatorArgs) -> anyhow::Result<ExitCode> {
             median_ms: s.p50,
             p99_ms: s.p99,
             frames_per_s: 1e3 / s.p50,
+            cpu_ms,
         });
     }
     bar.finish_and_clear();
@@ -152,6 +193,12 @@ fn estimator(args: EstimatorArgs) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
+/// CPU time of this process so far (every thread, the kernel's exact accounting,
+/// `CLOCK_PROCESS_CPUTIME_ID` on Linux), ns; `None` where the system does not say.
+fn process_cpu_ns() -> Option<u64> {
+    cpu_time::ProcessTime::try_now().ok().map(|t| t.as_duration().as_nanos() as u64)
+}
+
 enum Case {
     Member(usize),
     Serial,
@@ -168,11 +215,12 @@ fn print_table(r: &Report) {
         println!("CPU tuning: {t}");
     }
     println!();
-    println!("| case | min ms | median ms | p99 ms | frames/s |");
-    println!("| --- | ---: | ---: | ---: | ---: |");
+    println!("| case | min ms | median ms | p99 ms | frames/s | CPU ms per run |");
+    println!("| --- | ---: | ---: | ---: | ---: | ---: |");
     for row in &r.rows {
+        let cpu = row.cpu_ms.map_or_else(|| "–".to_owned(), |c| format!("{c:.2}"));
         println!(
-            "| {} | {:.2} | {:.2} | {:.2} | {:.1} |",
+            "| {} | {:.2} | {:.2} | {:.2} | {:.1} | {cpu} |",
             row.case, row.min_ms, row.median_ms, row.p99_ms, row.frames_per_s
         );
     }

@@ -1,7 +1,13 @@
 //! `plyfollow run --config FILE [--nodes camera,perception,control,ur] [--record DIR]`: the chosen
-//! nodes in one process, each its own Zenoh participant, and optionally a recording of the whole
+//! nodes in one process, sharing one Zenoh session, and optionally a recording of the whole
 //! cell; Ctrl-C or SIGTERM stops them, the robot commanded to zero first, the recording completed
 //! last.
+//!
+//! One session, not one per node: Zenoh hands a sample from a publisher to a subscriber of the
+//! same session in process, where separate sessions would each carry it over a loopback TCP
+//! link (serialised, written, woken for and read back by Zenoh's threads) — at 125 robot states
+//! and about 150 commands a second that cost more CPU than the control core itself
+//! (BENCHMARKS.md, "Edge efficiency"). Nodes in other processes still meet on the network.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -120,23 +126,16 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         ),
         None => None,
     };
-    let rt = crate::runtime(2)?;
+    let rt = crate::runtime(1)?;
     rt.block_on(async move {
         let keys = loaded.keys.clone();
-        let mut sessions = Vec::new();
-        let mut k = 0usize;
-        let mut next_args = || {
-            let a = args.zenoh.for_participant(k);
-            k += 1;
-            a
-        };
+        let session = args.zenoh.open().await?;
+        let s = &session;
         // The recorder first, so it sees the nodes' first messages.
         let recorder = match &record_path {
             Some(path) => {
-                let s = next_args().open().await?;
                 let options = RecordOptions::from_section(&loaded.config.record, &loaded.config.cell);
-                let r = Recorder::record_cell(&s, &keys, path, &options).await?;
-                sessions.push(s);
+                let r = Recorder::record_cell(s, &keys, path, &options).await?;
                 Some((r, std::time::Instant::now()))
             }
             None => None,
@@ -145,10 +144,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             let options = loaded
                 .camera_options(card.as_ref())
                 .context("[camera]: the topic has no Zenoh key (checked when the file was loaded)")?;
-            let s = next_args().open().await?;
-            let node = CameraNode::start(&s, &keys, options).await?;
-            sessions.push(s);
-            Some(node)
+            Some(CameraNode::start(s, &keys, options).await?)
         } else {
             None
         };
@@ -159,18 +155,14 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                     .cloned()
                     .context("the perception node needs a model folder: its card holds the preprocessing")?;
                 let options = loaded.perception_options(card.preprocess.clone());
-                let s = next_args().open().await?;
-                let node = PerceptionNode::start(&s, &keys, est, options).await?;
-                sessions.push(s);
+                let node = PerceptionNode::start(s, &keys, est, options).await?;
                 info!(model = %loaded.model_dir.display(), "perception node started");
                 Some(node)
             }
             None => None,
         };
         let control = if want(Node::Control) {
-            let s = next_args().open().await?;
-            let node = ControlNode::start(&s, &keys, loaded.config.core, loaded.control_options()).await?;
-            sessions.push(s);
+            let node = ControlNode::start(s, &keys, loaded.config.core, loaded.control_options()).await?;
             info!(
                 rate_hz = 1e6 / loaded.config.core.control_period_us.micros as f64,
                 "control node started"
@@ -180,9 +172,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             None
         };
         let bridge = if want(Node::Ur) {
-            let s = next_args().open().await?;
-            let b = UrBridge::start(&s, &keys, loaded.bridge_options()).await?;
-            sessions.push(s);
+            let b = UrBridge::start(s, &keys, loaded.bridge_options()).await?;
             info!(address = loaded.config.ur.address, "UR bridge started");
             Some(b)
         } else {
@@ -215,9 +205,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             let report = r.stop()?;
             info!("{}", crate::record::summary(&report, started.elapsed().as_secs_f64()));
         }
-        for s in sessions {
-            let _ = s.close().await;
-        }
+        let _ = session.close().await;
         Ok(ExitCode::SUCCESS)
     })
 }
