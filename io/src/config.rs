@@ -114,9 +114,9 @@ pub struct PerceptionSection {
     pub min_valid_fraction: f64,
     /// `perception/status` messages per second.
     pub status_hz: f64,
-    /// How many ensemble members run at once: 1 runs them one after another on the perception
-    /// thread (the least CPU per frame); more hands each to its own worker thread, at most this
-    /// many at once (a shorter inference when cores are free, more CPU for the hand-offs).
+    /// How many ensemble members run at once, each on its own worker thread (default 3: the
+    /// shipped ensemble all at once); 1 runs them one after another on the perception thread
+    /// (less CPU for hand-offs, a longer inference).
     pub members_at_once: usize,
 }
 
@@ -129,7 +129,7 @@ impl Default for PerceptionSection {
             mask_max_age_frames: 2,
             min_valid_fraction: 0.2,
             status_hz: 1.0,
-            members_at_once: 1,
+            members_at_once: 3,
         }
     }
 }
@@ -211,8 +211,8 @@ pub struct ControlSection {
     /// Real-time scheduling for the control thread: `SCHED_FIFO` at this priority (1–99; 0 =
     /// normal scheduling). Needs `CAP_SYS_NICE` or an `rtprio` limit; refused is logged.
     pub realtime_priority: u8,
-    /// Tick as soon as a new estimate arrives and restart the tick grid from there (no interval
-    /// longer than the period; about one tick per frame more). Off: estimates wait for the
+    /// Tick as soon as a new estimate arrives and restart the tick grid from there (no deadline
+    /// more than a period after the previous tick; about one tick per frame more). Off: estimates wait for the
     /// next tick of the fixed grid, up to a whole period.
     pub tick_on_estimate: bool,
 }

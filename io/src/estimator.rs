@@ -6,8 +6,8 @@
 //! one optimised runnable per member for the card's fixed input shape, with its own reusable
 //! state. Estimating runs the members in parallel (one single-threaded worker per member, by
 //! default all at once, which BENCHMARKS.md found faster than two at a time) or, with
-//! [`Estimator::set_max_parallel`]`(1)`, one after another on the caller's thread (the perception
-//! node's default: the least CPU per frame, `perception.members_at_once`), de-normalises each
+//! [`Estimator::set_max_parallel`]`(1)`, one after another on the caller's thread (less CPU per
+//! frame, more latency: `perception.members_at_once`), de-normalises each
 //! output (`value = output · scale + offset`) and returns the mean and the per-parameter standard
 //! deviation. A single model instead uses tract's multithreaded matrix products on every core. A
 //! NaN or infinite output is an error for that frame, never a value.

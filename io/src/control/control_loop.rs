@@ -186,7 +186,8 @@ impl ControlLoop {
             self.window.record_work(work_us);
             self.totals.record_work(work_us);
             prev_wake = Some(wake);
-            // A tick for a new estimate restarts the grid from it: no interval exceeds the period.
+            // A tick for a new estimate restarts the grid from it: no deadline is more than a period
+            // after the previous tick.
             deadline = if early { wake + period } else { deadline + period };
         }
         let now = self.clock.now();

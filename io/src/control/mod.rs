@@ -42,8 +42,8 @@
 //!   estimate callback wakes the control thread, which ticks at once and restarts its grid
 //!   from that tick (`wake + k · period`). The 30 frames/s camera and the 125 Hz grid are not
 //!   commensurate, so on the fixed grid an estimate waited up to a whole period (4 ms on
-//!   average) for the tick that used it; now it waits for a thread wake-up. No interval between
-//!   ticks gets longer than the period, so every timing bound of the core (the watchdogs, the
+//!   average) for the tick that used it; now it waits for a thread wake-up. No deadline is more
+//!   than a period after the previous tick (lateness aside, as before), so every timing bound of the core (the watchdogs, the
 //!   stop times, the braking distances that assume at most two periods between ticks) holds as
 //!   before; one interval per estimate gets shorter, and the core limits each tick's change
 //!   by its measured interval. The cost: one tick per frame more than 125/s (about 150/s at

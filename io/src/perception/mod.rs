@@ -50,8 +50,8 @@ pub struct PerceptionOptions {
     pub min_valid_fraction: f64,
     /// How often `perception/status` is published.
     pub status_period: Duration,
-    /// How many ensemble members run at once ([`crate::estimator::Estimator::set_max_parallel`]; 1: one after
-    /// another on the node's thread).
+    /// How many ensemble members run at once ([`crate::estimator::Estimator::set_max_parallel`];
+    /// default: all; 1: one after another on the node's thread).
     pub members_at_once: usize,
 }
 
@@ -64,7 +64,7 @@ impl Default for PerceptionOptions {
             mask_max_age_frames: 2,
             min_valid_fraction: 0.2,
             status_period: Duration::from_secs(1),
-            members_at_once: 1,
+            members_at_once: usize::MAX,
         }
     }
 }
