@@ -47,6 +47,21 @@ struct Rig {
     feeders: Vec<tokio::task::JoinHandle<()>>,
 }
 
+/// Estimate `seq` of a person at `y` (m), its frame captured 30 ms before now.
+fn estimate(seq: u64, y: f64) -> Estimate {
+    Estimate {
+        seq,
+        frame_seq: seq,
+        captured_stamp_us: wall_us() - 30_000,
+        value: Deformation::new(0.0, y, 0.0, 0.0, 0.0),
+        spread: PerAxis::default(),
+        members: vec![],
+        preprocess_us: 0,
+        inference_us: 0,
+        valid_fraction: 1.0,
+    }
+}
+
 /// Parameters with watchdog ages that a slow, shared machine keeps to.
 fn params() -> Params {
     let mut p = Params::default();
@@ -130,17 +145,7 @@ async fn rig(cell: &str) -> Rig {
                 continue;
             }
             let y = *f.y.lock().unwrap();
-            let msg = Estimate {
-                seq,
-                frame_seq: seq,
-                captured_stamp_us: wall_us() - 30_000,
-                value: Deformation::new(0.0, y, 0.0, 0.0, 0.0),
-                spread: PerAxis::default(),
-                members: vec![],
-                preprocess_us: 0,
-                inference_us: 0,
-                valid_fraction: 1.0,
-            };
+            let msg = estimate(seq, y);
             seq += 1;
             est_pub.put(serde_json::to_vec(&msg).unwrap()).await.unwrap();
         }
@@ -462,17 +467,7 @@ async fn a_new_estimate_ticks_at_once_and_restarts_the_grid() {
     let before = count();
     tokio::time::sleep(period / 10).await;
     let est_pub = test.declare_publisher(keys.perception_estimate()).await.unwrap();
-    let msg = Estimate {
-        seq: 1,
-        frame_seq: 1,
-        captured_stamp_us: wall_us() - 30_000,
-        value: Deformation::new(0.0, 0.6, 0.0, 0.0, 0.0),
-        spread: PerAxis::default(),
-        members: vec![],
-        preprocess_us: 0,
-        inference_us: 0,
-        valid_fraction: 1.0,
-    };
+    let msg = estimate(1, 0.6);
     est_pub.put(serde_json::to_vec(&msg).unwrap()).await.unwrap();
     // The tick after the estimate's, a whole period later.
     while count() < before + 2 {
