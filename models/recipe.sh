@@ -2,7 +2,8 @@
 # The shipped models' recipe, from a synthetic dataset to an evaluated model folder:
 #   models/recipe.sh OUT WORK [extra `plyfollow-sim dataset` arguments, e.g. --material cotton_60x90]
 # OUT is the model folder (its name is the card's), WORK holds the dataset (~12 GB) and the
-# prepared arrays (~2 GB); LR and BATCH, both set, replace the search. About 2.5–3 hours on the
+# prepared arrays (~2 GB); LR and BATCH, both set, replace the search; ARCH (default compact)
+# is the training's --arch. A dataset already in WORK is resumed, not rendered again. About 2.5–3 hours on the
 # 2-core machine of BENCHMARKS.md, run alone (torch's threads slow down many times over beside
 # another job: training/README.md).
 set -euo pipefail
@@ -34,13 +35,13 @@ bin=target/release
 if [ -n "${LR:-}" ] && [ -n "${BATCH:-}" ]; then
     best() { if [ "$1" = lr ]; then echo "$LR"; else echo "$BATCH"; fi; }
 else
-    training/run.sh search --prepared "$work/prep" --split "$work/data/split.csv" --arch compact \
+    training/run.sh search --prepared "$work/prep" --split "$work/data/split.csv" --arch "${ARCH:-compact}" \
         --trials 5 --epochs 3 --limit-batches 50 --batches 32,64,128 --lr-min 3e-4 --lr-max 3e-3 \
         --rot-deg 1 --shift-px 1 --out "$work/search.json"
     best() { python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['best'][sys.argv[2]])" "$work/search.json" "$1"; }
 fi
 # 5. The three members (the lr and batch the search found), export, verification, card.
-training/run.sh train --prepared "$work/prep" --split "$work/data/split.csv" --arch compact \
+training/run.sh train --prepared "$work/prep" --split "$work/data/split.csv" --arch "${ARCH:-compact}" \
     --name "$(basename "$out")" --out "$out" --force --lr "$(best lr)" --batch "$(best batch)" \
     --epochs 45 --rot-deg 1 --shift-px 1
 # 6. The Rust side's evaluation (box plots, tables, spread calibration) over the test and

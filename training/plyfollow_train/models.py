@@ -4,6 +4,10 @@ inside the model (so inside the exported graph): the Rust side feeds metres.
 
 - `compact`: ours, for CPU inference in tract; two input channels built in the graph,
   (depth − μ)/σ on valid pixels (0 elsewhere) and the validity mask (depth > 0).
+- `compact-patch4`: `compact` with a 4×4 stride-4 stem straight to 24² (32 channels, as many
+  as the values of a 2-channel 4×4 patch) in place of its 48² and 24² stages, where tract is
+  slowest; `compact-patch4-24` adds a 3×3 conv at 24². Cheaper and a little less accurate than
+  `compact` (training/README.md).
 - `densenet121` (the paper's), `vgg11_bn`, `resnet18` (its comparison): torchvision, first conv
   replaced by a 1-channel conv (weights = sum over the three ImageNet channels when the ImageNet
   weights are in the local torch hub cache; otherwise random init with a loud warning), head
@@ -22,20 +26,30 @@ from pathlib import Path
 import torch
 from torch import nn
 
-ARCHS = ("compact", "densenet121", "vgg11_bn", "resnet18")
+ARCHS = ("compact", "compact-patch4", "compact-patch4-24", "densenet121", "vgg11_bn", "resnet18")
 
 
 class CompactNet(nn.Module):
     """Stride-2 conv+BN+ReLU stages, a second 3×3 conv per stage from the second on, global
     average pooling (any input size) and a small MLP head."""
 
-    def __init__(self, widths=(24, 32, 48, 64, 96), head: int = 128, in_ch: int = 2):
+    def __init__(self, widths=(24, 32, 48, 64, 96), head: int = 128, in_ch: int = 2, patch_stem: int = 0,
+                 stem_conv: bool = False):
+        """`patch_stem` > 0: a `patch_stem`-channel 4×4 stride-4 stem (no padding) first, with
+        a second 3×3 conv at its resolution when `stem_conv`, and every stage after it with its
+        second conv."""
         super().__init__()
         layers: list[nn.Module] = []
         c = in_ch
+        if patch_stem:
+            layers += [nn.Conv2d(c, patch_stem, 4, stride=4, bias=False), nn.BatchNorm2d(patch_stem),
+                       nn.ReLU(inplace=True)]
+            c = patch_stem
+            if stem_conv:
+                layers += [nn.Conv2d(c, c, 3, padding=1, bias=False), nn.BatchNorm2d(c), nn.ReLU(inplace=True)]
         for i, w in enumerate(widths):
             layers += [nn.Conv2d(c, w, 3, stride=2, padding=1, bias=False), nn.BatchNorm2d(w), nn.ReLU(inplace=True)]
-            if i > 0:
+            if i > 0 or patch_stem:
                 layers += [nn.Conv2d(w, w, 3, padding=1, bias=False), nn.BatchNorm2d(w), nn.ReLU(inplace=True)]
             c = w
         self.features = nn.Sequential(*layers)
@@ -108,6 +122,10 @@ def build(arch: str, input_hw: tuple[int, int], pretrained: str = "auto", log=pr
     if arch == "compact":
         info["init"] = "random (ours, no pretrained weights)"
         return DepthModel(arch, CompactNet(), channels=2), info
+    if arch in ("compact-patch4", "compact-patch4-24"):
+        info["init"] = "random (ours, no pretrained weights)"
+        net = CompactNet(widths=(48, 64, 96), patch_stem=32, stem_conv=arch == "compact-patch4-24")
+        return DepthModel(arch, net, channels=2), info
 
     import torchvision.models as tvm
     enum, ctor = {

@@ -10,9 +10,10 @@ from plyfollow_train.export import (CARD_KEYS, TRACT_OPS, ExportError, check_gra
 from plyfollow_train.models import build
 
 
-def test_compact_any_size_and_tract_ops(tmp_path):
+@pytest.mark.parametrize("arch", ["compact", "compact-patch4", "compact-patch4-24"])
+def test_compact_any_size_and_tract_ops(tmp_path, arch):
     for hw in [(32, 32), (48, 64)]:
-        m, _ = build("compact", hw)
+        m, _ = build(arch, hw)
         m.set_depth_stats(0.6, 0.1)
         m.eval()
         p = tmp_path / f"c{hw[0]}x{hw[1]}.onnx"
@@ -22,6 +23,20 @@ def test_compact_any_size_and_tract_ops(tmp_path):
         x = np.random.default_rng(0).uniform(0.3, 1.5, (3, 1, *hw)).astype(np.float32)
         x[:, :, :5] = 0
         assert verify(p, m, x) < 1e-5
+
+
+def test_patch_stems_go_straight_to_a_quarter():
+    """The patch stems replace compact's 48² and 24² stages: 96² in, 32 × 24² after the stem
+    (and after `-24`'s extra conv), compact's 48 × 12² stage next."""
+    x = torch.zeros(1, 2, 96, 96)
+    for arch, stem_layers in [("compact-patch4", 3), ("compact-patch4-24", 6)]:
+        m, _ = build(arch, (96, 96))
+        f = m.backbone.features.eval()
+        first = f[0]
+        assert (first.kernel_size, first.stride, first.padding) == ((4, 4), (4, 4), (0, 0))
+        assert f[:stem_layers](x).shape == (1, 32, 24, 24)
+        assert f[:stem_layers + 3](x).shape == (1, 48, 12, 12)
+        assert m(torch.zeros(1, 1, 96, 96)).shape == (1, 5)
 
 
 def test_verify_fails_when_graph_and_model_differ(tmp_path):
