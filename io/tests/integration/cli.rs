@@ -322,6 +322,43 @@ fn bench_estimator_profile_times_every_operator_of_the_first_member() {
 }
 
 #[test]
+fn bench_estimator_paces_its_runs_and_refuses_a_bad_pace() {
+    let single = fixtures().join("single");
+    let t = std::time::Instant::now();
+    let o = plyfollow(&[
+        "bench",
+        "estimator",
+        "--model",
+        p(&single),
+        "--runs",
+        "4",
+        "--warmup",
+        "1",
+        "--pace-ms",
+        "60",
+        "--json",
+    ]);
+    let elapsed = t.elapsed();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let r: Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert_eq!(r["pace_ms"], 60.0);
+    // One member, one case: five runs, each followed by its sleep.
+    assert!(elapsed >= std::time::Duration::from_millis(5 * 60), "{elapsed:?}");
+    // The times leave the sleep out.
+    let med = r["rows"][0]["median_ms"].as_f64().unwrap();
+    assert!(med < 60.0, "{r}");
+    for (bad, shown) in [("nan", "NaN"), ("20000", "20000")] {
+        let o = plyfollow(&["bench", "estimator", "--model", p(&single), "--pace-ms", bad]);
+        assert!(!o.status.success());
+        assert!(
+            stderr(&o).contains(&format!("--pace-ms {shown} must be between 0 and 10000")),
+            "{}",
+            stderr(&o)
+        );
+    }
+}
+
+#[test]
 fn bench_estimator_reports_every_member_and_the_ensemble() {
     let o = plyfollow(&[
         "bench",

@@ -1,7 +1,7 @@
 //! `plyfollow bench …`: speed measurements on this machine.
 
 use std::process::ExitCode;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -35,6 +35,11 @@ pub struct EstimatorArgs {
     /// print them, slowest first (with --json: as JSON).
     #[arg(long)]
     profile: bool,
+    /// Sleep this long after every run (e.g. 33, a 30 frames/s camera's interval), so each run
+    /// starts the way it does in a cell: after other work had the cores and their caches.
+    /// The times and the CPU per run leave the sleep out.
+    #[arg(long, default_value_t = 0.0, value_name = "MS")]
+    pace_ms: f64,
 }
 
 #[derive(Debug, Serialize)]
@@ -57,6 +62,8 @@ struct Report {
     cores: usize,
     cpu_tuning: Option<String>,
     runs: usize,
+    /// The sleep after every run, ms (0: back to back).
+    pace_ms: f64,
     rows: Vec<Row>,
 }
 
@@ -83,6 +90,12 @@ fn input(shape: [usize; 4]) -> Vec<f32> {
 
 fn estimator(args: EstimatorArgs) -> anyhow::Result<ExitCode> {
     anyhow::ensure!(args.runs > 0, "--runs must be at least 1");
+    anyhow::ensure!(
+        args.pace_ms.is_finite() && (0.0..=10_000.0).contains(&args.pace_ms),
+        "--pace-ms {} must be between 0 and 10000",
+        args.pace_ms
+    );
+    let pace = Duration::from_secs_f64(args.pace_ms * 1e-3);
     let mut est = args.model.load()?;
     let shape = est.input_shape();
     let x = input(shape);
@@ -159,6 +172,9 @@ fn estimator(args: EstimatorArgs) -> anyhow::Result<ExitCode> {
                 times.push(t.elapsed().as_secs_f64() * 1e3);
             }
             bar.inc(1);
+            if !pace.is_zero() {
+                std::thread::sleep(pace);
+            }
         }
         let cpu_ms = cpu_start
             .zip(process_cpu_ns())
@@ -183,6 +199,7 @@ fn estimator(args: EstimatorArgs) -> anyhow::Result<ExitCode> {
         cores,
         cpu_tuning: plyfollow_io::estimator::cpu_tuning().map(str::to_owned),
         runs: args.runs,
+        pace_ms: args.pace_ms,
         rows,
     };
     if args.json {
@@ -208,8 +225,17 @@ enum Case {
 
 fn print_table(r: &Report) {
     println!(
-        "{}: {} member(s), input {:?}, {} core(s), {} timed runs per case",
-        r.model, r.members, r.input_shape, r.cores, r.runs
+        "{}: {} member(s), input {:?}, {} core(s), {} timed runs per case{}",
+        r.model,
+        r.members,
+        r.input_shape,
+        r.cores,
+        r.runs,
+        if r.pace_ms > 0.0 {
+            format!(", {} ms of sleep after each", r.pace_ms)
+        } else {
+            String::new()
+        }
     );
     if let Some(t) = &r.cpu_tuning {
         println!("CPU tuning: {t}");
