@@ -133,7 +133,23 @@ async fn the_real_nodes_run_over_mutual_tls_and_a_monitor_cannot_move_the_robot(
         control.counters(),
         bridge.counters()
     );
-    assert_eq!(bridge.counters().commands_refused, 0, "{:?}", bridge.counters());
+    // Through a router Zenoh may deliver the control node's first commands before its claim's
+    // liveliness token: those few are refused as from no holder (foreign, never a stop), and
+    // once the claim is seen none is (at 125 Hz, 25 commands are the bridge's 200 ms grace).
+    let early = bridge.counters();
+    assert_eq!(early.commands_refused, early.commands_foreign, "{early:?}");
+    assert!(early.commands_refused <= 25, "{early:?}");
+    assert!(
+        wait_until(LONG, || bridge.counters().commands_received > early.commands_received + 10).await,
+        "{:?}",
+        bridge.counters()
+    );
+    assert_eq!(
+        bridge.counters().commands_refused,
+        early.commands_refused,
+        "{:?}",
+        bridge.counters()
+    );
     // The control node is disabled until an operator enables it: it commands stops.
     assert_ne!(ur.sim(|s| s.status().follower), FollowerStatus::Following);
     control.stop();
