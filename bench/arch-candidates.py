@@ -19,7 +19,7 @@ from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "training"))
 from plyfollow_train.export import export_onnx  # noqa: E402
-from plyfollow_train.models import DepthModel, build  # noqa: E402
+from plyfollow_train.models import CompactNet, DepthModel, build  # noqa: E402
 
 CARD = Path(__file__).resolve().parents[1] / "models" / "plyfollow-compact" / "model.toml"
 
@@ -31,7 +31,7 @@ def cbr(c_in: int, c_out: int, k: int = 3, stride: int = 1, pad: int = 1) -> lis
 
 class Net(nn.Module):
     """A feature stack of (c_in, c_out, kernel, stride, pad) convolutions, then the shipped pool
-    and head."""
+    and head: for layouts `CompactNet`'s options cannot express."""
 
     def __init__(self, convs: list[tuple[int, int, int, int, int]], head: int = 128):
         super().__init__()
@@ -58,11 +58,6 @@ def stages(widths, double_from: int = 1, c_in: int = 2):
     return out
 
 
-def tail(c: int):
-    """The shipped stages at 12², 6² and 3² (48, 64, 96 channels), from `c` channels at 24²."""
-    return stages((48, 64, 96), double_from=0, c_in=c)
-
-
 CANDIDATES = {
     # The shipped layout, random weights: the reference of every ratio.
     "shipped": lambda: build("compact", (96, 96))[0].backbone,
@@ -70,13 +65,13 @@ CANDIDATES = {
     # many as the 2 × 4 × 4 values of a patch), no second conv at 24², the shipped stages after.
     "compact-patch4": lambda: build("compact-patch4", (96, 96))[0].backbone,
     # Fewer channels where the activations are largest.
-    "w16-24": lambda: Net(stages((16, 24, 48, 64, 96))),
+    "w16-24": lambda: CompactNet(widths=(16, 24, 48, 64, 96)),
     # The shipped widths without the second convolution at 24².
     "single-24": lambda: Net(stages((24, 32, 48, 64, 96), double_from=2)),
     # The training's `compact-patch4-24`: that stem, then a second 3×3 conv at 24².
     "compact-patch4-24": lambda: build("compact-patch4-24", (96, 96))[0].backbone,
     # `compact-patch4` with a 24-channel stem (fewer than a patch's 32 values).
-    "patch4-lean": lambda: Net([(2, 24, 4, 4, 0)] + tail(24)),
+    "patch4-lean": lambda: CompactNet(widths=(48, 64, 96), patch_stem=24),
 }
 
 
