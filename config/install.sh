@@ -8,7 +8,7 @@
 # What goes where (PREFIX defaults to /usr, DESTDIR to /):
 #   PREFIX/bin/plyfollow                         the binary (--binary, default target/release/plyfollow)
 #   PREFIX/lib/systemd/system/plyfollow*.{service,target}  the units (config/systemd/)
-#   PREFIX/share/plyfollow/models/plyfollow-compact/       the shipped model
+#   PREFIX/share/plyfollow/models/NAME/          the model config/plyfollow.toml names
 #   PREFIX/share/plyfollow/urscript/plyfollow_follower.script  the follower program for the controller
 #   PREFIX/share/plyfollow/foxglove/plyfollow.json      the live view's Foxglove layout
 #   PREFIX/share/doc/plyfollow/README.md         config/systemd/README.md
@@ -56,7 +56,11 @@ if [ "$real_root" = yes ] && [ "$(id -u)" -ne 0 ]; then
     fail "installing onto / needs root (or stage into a folder: --destdir DIR)"
 fi
 
-model_name=plyfollow-compact
+# The model is the one config/plyfollow.toml names (../models/NAME): that file owns the choice.
+model_name=$(sed -n 's|^model = "\.\./models/\([A-Za-z0-9._-]*\)".*$|\1|p' "$repo/config/plyfollow.toml")
+[ -n "$model_name" ] && [ "$(printf '%s\n' "$model_name" | wc -l)" -eq 1 ] \
+    || fail "config/plyfollow.toml: no single 'model = \"../models/NAME\"' line naming a shipped model"
+[ -f "$repo/models/$model_name/model.toml" ] || fail "config/plyfollow.toml names models/$model_name, which has no model.toml"
 share=$prefix/share/plyfollow
 unitdir=$prefix/lib/systemd/system
 

@@ -463,17 +463,43 @@ async fn foxgloves_client_sees_every_channel_of_the_live_view_and_cannot_publish
     let _ = session.close().await;
 }
 
-/// The model card's `[camera]` is the camera the training frames were rendered with: the one
-/// config/sim.toml configures (a camera source refuses any other).
+/// Every shipped model's card names the camera its training frames were rendered with — the one
+/// config/sim.toml configures (a camera source refuses any other; a card without `[camera]`
+/// would let any camera through) — and its members load in tract.
 #[test]
-fn the_shipped_cards_camera_is_the_simulators() {
-    let card = plyfollow_io::estimator::ModelCard::read(&root().join("models/plyfollow-compact")).unwrap();
-    let c = card.camera.expect("models/plyfollow-compact/model.toml has no [camera]");
+fn every_shipped_cards_camera_is_the_simulators_and_its_members_load() {
     let sim = plyfollow_world::config::SimConfig::load(&root().join("config/sim.toml"))
         .unwrap()
         .intrinsics;
-    assert_eq!(
-        (c.width, c.height, c.fx, c.fy, c.cx, c.cy),
-        (sim.width, sim.height, sim.fx, sim.fy, sim.cx, sim.cy)
-    );
+    let mut models: Vec<_> = std::fs::read_dir(root().join("models"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|d| d.join("model.toml").is_file())
+        .collect();
+    models.sort();
+    let names: Vec<_> = models
+        .iter()
+        .map(|d| d.file_name().unwrap().to_string_lossy().into_owned())
+        .collect();
+    for shipped in ["plyfollow-compact", "plyfollow-compact-cotton", "plyfollow-compact-patch4"] {
+        assert!(names.iter().any(|n| n == shipped), "models/{shipped} is gone: {names:?}");
+    }
+    for dir in &models {
+        let card = plyfollow_io::estimator::ModelCard::read(dir).unwrap();
+        let c = card
+            .camera
+            .unwrap_or_else(|| panic!("{}/model.toml has no [camera]", dir.display()));
+        assert_eq!(
+            (c.width, c.height, c.fx, c.fy, c.cx, c.cy),
+            (sim.width, sim.height, sim.fx, sim.fy, sim.cx, sim.cy),
+            "{}",
+            dir.display()
+        );
+        let mut estimator = plyfollow_io::estimator::Estimator::load_dir(dir).unwrap_or_else(|e| panic!("{}: {e}", dir.display()));
+        assert_eq!(estimator.members(), 3, "{}", dir.display());
+        // A flat surface 1 m away: every member runs and gives finite numbers.
+        let input = vec![1.0f32; estimator.input_shape().iter().product()];
+        let e = estimator.estimate(&input).unwrap_or_else(|e| panic!("{}: {e}", dir.display()));
+        assert!(e.members.iter().all(|m| m.is_finite()), "{}: {e:?}", dir.display());
+    }
 }
