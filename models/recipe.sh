@@ -3,9 +3,9 @@
 #   models/recipe.sh OUT WORK [extra `plyfollow-sim dataset` arguments, e.g. --material cotton_60x90]
 # OUT is the model folder (its name is the card's), WORK holds the dataset (~12 GB) and the
 # prepared arrays (~2 GB); LR and BATCH, both set, replace the search; ARCH (default compact)
-# is the training's --arch. A dataset already in WORK is resumed, not rendered again. About 2.5–3 hours on the
-# 2-core machine of BENCHMARKS.md, run alone (torch's threads slow down many times over beside
-# another job: training/README.md).
+# is the training's --arch. A dataset already in WORK is resumed, not rendered again. About
+# 2.5–3 hours on the 2-core machine of BENCHMARKS.md, run alone (torch's threads slow down many
+# times over beside another job: training/README.md).
 set -euo pipefail
 if [ $# -lt 2 ]; then
     echo "usage: $0 OUT WORK [plyfollow-sim dataset arguments...]" >&2
