@@ -36,7 +36,7 @@ run() {
 run "$tmp/install.log" config/install.sh --binary "$binary" --destdir "$stage"
 [ -s "$tmp/install.log" ] && { cat "$tmp/install.log" >&2; fail "install.sh into an empty DESTDIR printed something"; }
 for f in usr/bin/plyfollow etc/plyfollow/plyfollow.toml \
-    usr/share/plyfollow/models/plyfollow-compact/model.toml \
+    usr/share/plyfollow/models/plyfollow-compact-patch4/model.toml \
     usr/share/plyfollow/urscript/plyfollow_follower.script \
     usr/share/plyfollow/foxglove/plyfollow.json; do
     [ -f "$stage/$f" ] || fail "install.sh did not stage /$f"
@@ -71,7 +71,7 @@ for s in control conffiles postinst prerm postrm md5sums; do
     expect "control member $s" " $s\$| $s " "$tmp/info"
 done
 for f in /usr/bin/plyfollow /etc/plyfollow/plyfollow.toml /etc/plyfollow/certs/ \
-    /usr/share/plyfollow/models/plyfollow-compact/model.toml \
+    /usr/share/plyfollow/models/plyfollow-compact-patch4/model.toml \
     /usr/share/plyfollow/urscript/plyfollow_follower.script /usr/share/doc/plyfollow/README.md; do
     grep -qxF "$f" "$tmp/contents" || fail "the package lacks $f"
 done
@@ -84,13 +84,13 @@ grep -q '^/usr/\|^/lib' "$tmp/conffiles" && fail "a file outside /etc is marked 
 
 # 3. The installed configuration loads, model included, and the model runs.
 toml=$stage/etc/plyfollow/plyfollow.toml
-grep -qx 'model = "/usr/share/plyfollow/models/plyfollow-compact".*' "$toml" \
+grep -qx 'model = "/usr/share/plyfollow/models/plyfollow-compact-patch4".*' "$toml" \
     || fail "the staged plyfollow.toml does not name the installed model: $(grep '^model' "$toml")"
 sed "s|^model = \"/usr/share/|model = \"$stage/usr/share/|" "$toml" > "$tmp/rerooted.toml"
 run "$tmp/check.log" "$stage/usr/bin/plyfollow" config check "$tmp/rerooted.toml"
 grep -q '(present)' "$tmp/check.log" || { cat "$tmp/check.log" >&2; fail "config check: the model is not where the staged configuration says"; }
 run "$tmp/estimate.log" "$stage/usr/bin/plyfollow" estimate \
-    --model "$stage/usr/share/plyfollow/models/plyfollow-compact" io/tests/fixtures/sim-frame-g5.png
+    --model "$stage/usr/share/plyfollow/models/plyfollow-compact-patch4" io/tests/fixtures/sim-frame-g5.png
 
 # 4. systemd-analyze verify, against the staged tree plus this machine's own units (the staged
 # units name network-online.target, multi-user.target and the default dependencies).

@@ -6,10 +6,10 @@
 # some nodes (a Conv and its Relu), so read the rows with that in mind. Both profiles add timing
 # overhead per node: their totals are a little above the plain medians of bench/member-compare.sh.
 #
-# Usage: bench/layer-compare.sh [MODEL_DIR] [RUNS]   (default models/plyfollow-compact, 300)
+# Usage: bench/layer-compare.sh [MODEL_DIR] [RUNS]   (default models/plyfollow-compact-patch4, 300)
 set -euo pipefail
 cd "$(dirname "$0")/.."
-model="${1:-models/plyfollow-compact}"
+model="${1:-models/plyfollow-compact-patch4}"
 runs="${2:-300}"
 case "$runs" in '' | *[!0-9]* | 0) echo "error: RUNS must be a positive integer, got '$runs'" >&2; exit 2 ;; esac
 [ -f "$model/model.toml" ] || { echo "error: $model/model.toml: no such model folder" >&2; exit 2; }

@@ -8,10 +8,10 @@
 # onnxruntime and numpy: bench/onnxruntime-venv.sh (target/onnxruntime-venv, the first time).
 #
 # Usage: bench/member-compare.sh [MODEL_DIR] [RUNS] [ROUNDS]
-#        (default models/plyfollow-compact, 300 runs per member and round, 5 rounds)
+#        (default models/plyfollow-compact-patch4, 300 runs per member and round, 5 rounds)
 set -euo pipefail
 cd "$(dirname "$0")/.."
-model="${1:-models/plyfollow-compact}"
+model="${1:-models/plyfollow-compact-patch4}"
 runs="${2:-300}"
 rounds="${3:-5}"
 for v in "$runs" "$rounds"; do

@@ -15,8 +15,8 @@ use crate::filter::ErrorFilter;
 use crate::history::PoseHistory;
 use crate::kinematics::{KinematicLimit, Kinematics};
 use crate::limits::{Twist, limit_acceleration, limit_speed};
-use crate::params::{Law, ParamError, Params};
-use crate::predict::{GraspTracker, OscillationGuard};
+use crate::params::{ACCELERATION_SHARE, Law, LimitParams, ParamError, Params};
+use crate::predict::{FeedforwardGate, GraspTracker, OscillationGuard};
 use crate::time::{Duration, Instant};
 use crate::workspace::{Boundary, Workspace};
 use core::fmt;
@@ -583,6 +583,11 @@ pub struct Controller {
     tracker: GraspTracker,
     /// Fades the feedforward on an axis where it oscillates.
     guard: OscillationGuard,
+    /// `params.limits` with [`ACCELERATION_SHARE`] of their accelerations: what the commands are
+    /// shaped with (speeds in full).
+    shaping: LimitParams,
+    /// The feedforward's dead band, with its start threshold.
+    ff_gate: FeedforwardGate,
     history: PoseHistory,
     /// Bounds the command where the TCP may not go.
     workspace: Workspace,
@@ -600,6 +605,14 @@ pub struct Controller {
     estimate: Option<HeldEstimate>,
     events: Deque<Event, EVENT_CAPACITY>,
     stats: Stats,
+}
+
+fn shaping_limits(l: &LimitParams) -> LimitParams {
+    LimitParams {
+        linear_acceleration: l.linear_acceleration * ACCELERATION_SHARE,
+        angular_acceleration: l.angular_acceleration * ACCELERATION_SHARE,
+        ..*l
+    }
 }
 
 fn plausible(p: &PoseVec) -> bool {
@@ -624,13 +637,19 @@ impl Controller {
             filter: ErrorFilter::new(&params.filter, params.control_period_us.as_secs_f64()),
             tracker: GraspTracker::new(params.predictive, params.watchdog.hold_after_us),
             guard: OscillationGuard::new(),
+            shaping: shaping_limits(&params.limits),
+            ff_gate: FeedforwardGate::new(),
             history: PoseHistory::new(),
             workspace: Workspace::new(
                 params.workspace,
-                params.limits.linear_acceleration,
+                shaping_limits(&params.limits).linear_acceleration,
                 params.control_period_us.as_secs_f64(),
             ),
-            kinematics: Kinematics::new(&params.kinematics, &params.limits, params.control_period_us.as_secs_f64()),
+            kinematics: Kinematics::new(
+                &params.kinematics,
+                &shaping_limits(&params.limits),
+                params.control_period_us.as_secs_f64(),
+            ),
             joints: None,
             joints_invalid: false,
             robot: None,
@@ -698,6 +717,7 @@ impl Controller {
         if from != to.mode() {
             if to != State::Following {
                 self.filter.reset();
+                self.ff_gate = FeedforwardGate::new();
             }
             self.push_event(Event::ModeChanged { at, from, to: to.mode() });
         }
@@ -986,7 +1006,7 @@ impl Controller {
             if excess <= 0.0 { 0.0 } else { libm::copysign(excess, x) }
         };
         let mut mask = 0u8;
-        let ff: [f64; 5] = core::array::from_fn(|i| soft(ff[i], ff_bands[i]));
+        let ff = self.ff_gate.apply(ff, ff_bands);
         let ff = if p.law == Law::Predictive {
             self.guard.apply(ff, ff_bands, dt_s)
         } else {
@@ -1090,11 +1110,11 @@ impl Controller {
             };
             let (out, accel) = match self.tcp(now) {
                 Some(tcp) => {
-                    let g = self.workspace.govern(&tcp, &self.command, &capped, dt_s, &self.params.limits);
+                    let g = self.workspace.govern(&tcp, &self.command, &capped, dt_s, &self.shaping);
                     limits.boundary = g.boundary;
                     (g.command, g.acceleration_limited)
                 }
-                None => limit_acceleration(&self.command, &capped, dt_s, &self.params.limits),
+                None => limit_acceleration(&self.command, &capped, dt_s, &self.shaping),
             };
             limits.speed = speed;
             limits.acceleration = accel;

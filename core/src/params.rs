@@ -85,8 +85,21 @@ impl Default for LimitParams {
     }
 }
 
+/// The share of the acceleration limits the core shapes its commands with.
+///
+/// Whatever writes the command to the robot checks it against the full limits at its own clock
+/// (the UR bridge's guard: a twist that needs more than `a·Δt` since the block it last wrote
+/// waits, and a newer command replaces it). A stream exactly at the limit arrives there with
+/// the network's jitter and leaves no slack to catch up: each block waits most of a period,
+/// and one that waits past the next command's arrival is never written (SIL, the wall-clock
+/// demo's turn: 40 ms without a write, the block in force ran out and the robot got a mode-0
+/// stop, two or three times a run). With 10 % in hand each block needs 0.9 of its period, so a
+/// late one catches up within a few; the limits every command keeps are then 0.9 of the
+/// configured ones, which the property tests check as the configured ones.
+pub const ACCELERATION_SHARE: f64 = 0.9;
+
 impl LimitParams {
-    /// The longest controlled stop from any admissible command, in seconds:
+    /// The longest controlled stop from any admissible command at these accelerations, in seconds:
     /// `max(linear_speed / linear_acceleration, angular_speed / angular_acceleration)`.
     pub fn stop_time_s(&self) -> f64 {
         let lin = self.linear_speed / self.linear_acceleration;
@@ -328,14 +341,19 @@ impl Params {
     /// brakes each axis into its bound, a path to rest up to the command's L1 norm long, which
     /// the acceleration limit covers at `linear_acceleration` per second (each step shortens
     /// the L1 norm by at least its own length, since every axis's interval holds zero).
+    ///
+    /// The core brakes at [`ACCELERATION_SHARE`] of the limits, so its stops take up to
+    /// `1 / ACCELERATION_SHARE` times the limits' own.
     pub fn stop_time_s(&self) -> f64 {
         let l = &self.limits;
-        if self.workspace.is_everywhere() {
-            return l.stop_time_s();
-        }
-        let lin = libm::sqrt(3.0) * l.linear_speed / l.linear_acceleration;
-        let ang = l.angular_speed / l.angular_acceleration;
-        if lin > ang { lin } else { ang }
+        let full = if self.workspace.is_everywhere() {
+            l.stop_time_s()
+        } else {
+            let lin = libm::sqrt(3.0) * l.linear_speed / l.linear_acceleration;
+            let ang = l.angular_speed / l.angular_acceleration;
+            if lin > ang { lin } else { ang }
+        };
+        full / ACCELERATION_SHARE
     }
 
     /// Rejects inconsistent parameters with an error that names the first bad one.

@@ -472,3 +472,121 @@ mod guard_tests {
         assert_eq!(g.weights(), [1.0; 5]);
     }
 }
+
+/// How far beyond its dead band a tracked speed must go before the feedforward starts on an axis
+/// where it is off: [`FeedforwardGate`].
+pub const FEEDFORWARD_START: f64 = 2.0;
+
+/// The feedforward's dead band, with a start threshold above it (a hysteresis) per axis of R.
+///
+/// The estimate of a still ply does not only flicker frame to frame, which the tracker smooths:
+/// a model's error also wanders over half a second by a few millimetres as noise and lighting
+/// change, and the tracker reads that as a person moving at 10–20 mm/s. Fed forward, it moves
+/// the robot while the person stands still, and on a ply the model over-reads in motion that
+/// motion grows into a limit cycle (SIL: the stiffer prepreg, 77 mm/s at 1.2 Hz in a pause).
+/// So an axis whose feedforward is off starts it only once the tracked speed exceeds
+/// [`FEEDFORWARD_START`] times the band; once on, it stays on down to the band itself, so a
+/// person walking keeps their feedforward whatever their pace does near the band. Above the
+/// band the band is subtracted, as without the gate; it only ever scales the feedforward down.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct FeedforwardGate {
+    /// Per axis: the sign the feedforward is on with, 0 where it is off.
+    on: [i8; 5],
+}
+
+impl FeedforwardGate {
+    /// A gate with every axis off.
+    pub const fn new() -> Self {
+        FeedforwardGate { on: [0; 5] }
+    }
+
+    /// This tick's feedforward `ff` through the dead band `band` (per axis, ≥ 0) and the gate.
+    /// An axis is on in one direction: turning back goes through off, and starts afresh.
+    pub fn apply(&mut self, ff: [f64; 5], band: [f64; 5]) -> [f64; 5] {
+        core::array::from_fn(|i| {
+            let speed = libm::fabs(ff[i]);
+            let sign: i8 = if ff[i] > 0.0 { 1 } else { -1 };
+            let threshold = if self.on[i] == sign { band[i] } else { FEEDFORWARD_START * band[i] };
+            // A non-finite speed (never from a finite estimate) is off, not fed forward.
+            if speed.is_finite() && speed > threshold {
+                self.on[i] = sign;
+                libm::copysign(speed - band[i], ff[i])
+            } else {
+                self.on[i] = 0;
+                0.0
+            }
+        })
+    }
+
+    /// Bit `i` set: axis `i`'s feedforward is on.
+    pub fn on(&self) -> u8 {
+        self.on
+            .iter()
+            .enumerate()
+            .fold(0, |bits, (i, s)| if *s != 0 { bits | 1 << i } else { bits })
+    }
+}
+
+#[cfg(test)]
+mod gate_tests {
+    use super::*;
+
+    const BAND: [f64; 5] = [0.01; 5];
+
+    #[test]
+    fn the_feedforward_starts_above_its_start_threshold_and_stops_at_its_band() {
+        let mut g = FeedforwardGate::new();
+        // From off: up to the start threshold nothing passes, however long it lasts.
+        for _ in 0..100 {
+            assert_eq!(g.apply([0.0199, -0.0199, 0.012, 0.0, 0.01], BAND), [0.0; 5]);
+        }
+        assert_eq!(g.on(), 0);
+        // Past it, the band is subtracted as without the gate, signs kept.
+        let out = g.apply([0.0201, -0.03, 0.0, 0.0, 0.0], BAND);
+        assert!((out[0] - 0.0101).abs() < 1e-12 && (out[1] + 0.02).abs() < 1e-12, "{out:?}");
+        assert_eq!(g.on(), 0b11);
+        // Once on, it stays on down to the band (a person slowing keeps their feedforward) …
+        let out = g.apply([0.0101, -0.0101, 0.0, 0.0, 0.0], BAND);
+        assert!(out[0] > 0.0 && out[1] < 0.0, "{out:?}");
+        // … and turning back starts afresh: the other way needs the start threshold.
+        assert_eq!(g.apply([-0.0101, 0.001, 0.0, 0.0, 0.0], BAND)[..2], [0.0, 0.0]);
+        assert_eq!(g.on(), 0);
+        // A non-finite speed never passes, and turns the axis off.
+        let mut g = FeedforwardGate::new();
+        g.apply([0.05; 5], BAND);
+        assert_eq!(g.apply([f64::NAN, f64::INFINITY, 0.05, 0.05, 0.05], BAND)[..2], [0.0, 0.0]);
+        assert_eq!(g.on(), 0b11100);
+    }
+}
+
+#[cfg(test)]
+mod gate_properties {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn speed() -> impl Strategy<Value = f64> {
+        prop_oneof![-0.05..0.05f64, Just(f64::NAN), Just(f64::INFINITY), Just(-f64::INFINITY), Just(0.0)]
+    }
+
+    proptest! {
+        /// Whatever comes in, the gate never feeds forward more than the plain dead band would,
+        /// never the other way, and nothing within the band.
+        #[test]
+        fn the_gate_only_ever_scales_the_dead_banded_feedforward_down(
+            ticks in proptest::collection::vec(proptest::array::uniform5(speed()), 1..200),
+            band in proptest::array::uniform5(0.0..0.03f64),
+        ) {
+            let mut g = FeedforwardGate::new();
+            for ff in ticks {
+                let out = g.apply(ff, band);
+                for i in 0..5 {
+                    let plain = if ff[i].is_finite() { (libm::fabs(ff[i]) - band[i]).max(0.0) } else { 0.0 };
+                    prop_assert!(out[i].is_finite(), "{out:?} from {ff:?}");
+                    prop_assert!(libm::fabs(out[i]) <= plain, "{} beyond the dead band's {plain}", out[i]);
+                    prop_assert!(out[i] == 0.0 || out[i].signum() == ff[i].signum(), "{} against {}", out[i], ff[i]);
+                    prop_assert!(out[i] == 0.0 || libm::fabs(out[i]) == plain, "on, the band is subtracted and no more");
+                }
+            }
+        }
+    }
+}

@@ -123,7 +123,7 @@ pub struct PerceptionSection {
 impl Default for PerceptionSection {
     fn default() -> Self {
         PerceptionSection {
-            model: PathBuf::from("../models/plyfollow-compact"),
+            model: PathBuf::from("../models/plyfollow-compact-patch4"),
             frame_size: None,
             use_mask: false,
             mask_max_age_frames: 2,
@@ -587,7 +587,7 @@ mod tests {
         let l = parse("").unwrap();
         assert_eq!(l.config, Config::default());
         assert_eq!(l.keys.prefix(), "plyfollow/cell1");
-        assert_eq!(l.model_dir, Path::new("/cells/a/../models/plyfollow-compact"));
+        assert_eq!(l.model_dir, Path::new("/cells/a/../models/plyfollow-compact-patch4"));
         assert_eq!(l.ur_poll_period(), Duration::from_millis(8));
     }
 

@@ -1,4 +1,4 @@
-//! The closed loop with the shipped CNN ensemble in it (`models/plyfollow-compact`, the default
+//! The closed loop with the shipped CNN ensemble in it (`models/plyfollow-compact-patch4`, the default
 //! of `config/sim.toml`): the simulator renders real depth frames, the perception node
 //! preprocesses them and runs the three members with tract, the control node and the UR bridge
 //! close the loop over real Zenoh and Modbus TCP, in real time.

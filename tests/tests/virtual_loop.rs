@@ -313,8 +313,8 @@ fn an_hour_of_people_and_faults_keeps_every_safety_invariant_in_virtual_time() {
 /// The mean of `values` `(t, d)` with `t` in `[from_s, to_s)`, as `[x, y, z, ry, rz]`.
 /// The shipped CNN estimating, in virtual time, with `law`, through the whole of `scenario`;
 /// returns the summary, the record and the scenario's segments.
-fn run_with_cnn(scenario: &str, law: Law, material: Option<&str>) -> (Summary, Record, Vec<Segment>, Deformation, PerAxis) {
-    let mut o = VirtualOptions::new(shipped_config(), 1);
+fn run_with_cnn(scenario: &str, law: Law, material: Option<&str>, seed: u64) -> (Summary, Record, Vec<Segment>, Deformation, PerAxis) {
+    let mut o = VirtualOptions::new(shipped_config(), seed);
     o.scenario = Some(scenario.to_owned());
     o.estimator = EstimatorChoice::Model(None);
     o.law = Some(law);
@@ -342,27 +342,39 @@ fn root() -> std::path::PathBuf {
 /// core acts on inside the dead band (+ 2 mm / 0.2° of filter lag) and the true ply inside it
 /// plus the model's own error on that pose (6 mm / 1°); and the robot still (under 20 mm/s) in
 /// the last second of every hold. The stillness is also checked on the stiffer prepreg, which
-/// the model over-reads in motion: there the feedforward set up a limit cycle until the core's
-/// oscillation guard.
+/// the model over-reads in motion, on four seeds: there a model's wandering error moved the
+/// robot in a pause, and on some seeds grew into a limit cycle, until the feedforward's start
+/// threshold (`FeedforwardGate`).
 #[test]
 fn the_predictive_law_keeps_the_ply_close_with_the_shipped_cnn_in_virtual_time() {
-    let cases = [
-        ("follow_demo", None, 0.020, 0.035, Some(2.0)),
-        ("wander", None, 0.030, f64::INFINITY, None),
-        ("follow_demo", Some("prepreg_stiff"), f64::INFINITY, f64::INFINITY, None),
+    let first = seed(1);
+    let mut cases = vec![
+        ("follow_demo", None, 0.020, 0.035, Some(2.0), first),
+        ("wander", None, 0.030, f64::INFINITY, None, first),
     ];
+    cases.extend((first..first + 4).map(|s| ("follow_demo", Some("prepreg_stiff"), f64::INFINITY, f64::INFINITY, None, s)));
     let results: Vec<_> = std::thread::scope(|s| {
         let handles: Vec<_> = cases
             .iter()
-            .map(|&(name, material, p95, max, rz)| {
-                s.spawn(move || (name, material, p95, max, rz, run_with_cnn(name, Law::Predictive, material)))
+            .map(|&(name, material, p95, max, rz, seed)| {
+                s.spawn(move || {
+                    (
+                        name,
+                        material,
+                        p95,
+                        max,
+                        rz,
+                        seed,
+                        run_with_cnn(name, Law::Predictive, material, seed),
+                    )
+                })
             })
             .collect();
         handles.into_iter().map(|h| h.join().unwrap()).collect()
     });
     let mut failures = Vec::new();
-    for (name, material, p95, max, rz_p95, (s, r, segments, reference, band)) in results {
-        let name = format!("{name} ({})", material.unwrap_or("prepreg"));
+    for (name, material, p95, max, rz_p95, seed, (s, r, segments, reference, band)) in results {
+        let name = format!("{name} ({}, seed {seed})", material.unwrap_or("prepreg"));
         eprint!("{}", s.to_text());
         if !s.faults.is_empty() || s.time_holding_s > 0.5 {
             failures.push(format!("{name}: faults {:?}, {:.1} s holding", s.faults, s.time_holding_s));

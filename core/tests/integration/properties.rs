@@ -592,7 +592,7 @@ fn moving_then_silent(law: Law) -> impl Strategy<Value = (Params, Vec<Input>)> {
         w.hold_after_us.micros = w.hold_after_us.micros.max(3 * MAX_TICK_GAP_US);
         w.fault_after_us.micros = w.fault_after_us.micros.max(w.hold_after_us.micros);
         let max_age = (w.hold_after_us.micros - 2 * MAX_TICK_GAP_US) as i64;
-        let silent_us = w.hold_after_us.micros + (p.limits.stop_time_s() * 1e6) as u64 + 3 * MAX_TICK_GAP_US;
+        let silent_us = w.hold_after_us.micros + (p.stop_time_s() * 1e6) as u64 + 3 * MAX_TICK_GAP_US;
 
         let robot = Input::Robot {
             age_us: 0,

@@ -249,7 +249,7 @@ proptest! {
     /// The shipped model card with bytes changed, cut or appended, in a folder without the
     /// members: always an error, naming the card or the member it could not find.
     #[test]
-    fn model_cards_mutated(bytes in mutated(std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/plyfollow-compact/model.toml")).unwrap())) {
+    fn model_cards_mutated(bytes in mutated(std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/plyfollow-compact-patch4/model.toml")).unwrap())) {
         let dir = Scratch::new("card");
         std::fs::write(dir.0.join("model.toml"), &bytes).unwrap();
         let e = plyfollow_io::estimator::Estimator::load_dir(&dir.0).err();

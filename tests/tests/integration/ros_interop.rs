@@ -20,7 +20,7 @@ use plyfollow_tests::free_port;
 use crate::recording::{frames_on, plyfollow_bin, python, root, run_replay, temp_dir};
 
 fn camera_options(form: KeyForm) -> CameraOptions {
-    let card = plyfollow_io::estimator::ModelCard::read(&root().join("models/plyfollow-compact")).unwrap();
+    let card = plyfollow_io::estimator::ModelCard::read(&root().join("models/plyfollow-compact-patch4")).unwrap();
     CameraOptions {
         image_key: ros_key(form, "/camera/depth/image_raw", IMAGE_TYPE, 0).unwrap(),
         camera_info_key: ros_key(form, "/camera/depth/camera_info", CAMERA_INFO_TYPE, 0).unwrap(),
@@ -159,7 +159,7 @@ fn json_lines(out: &std::process::Output) -> Vec<serde_json::Value> {
 fn estimate_reads_a_rosbags_bag_as_it_reads_the_same_frames_as_pngs() {
     let dir = temp_dir("bag");
     let pngs = rendered_frames(&dir);
-    let model = root().join("models/plyfollow-compact");
+    let model = root().join("models/plyfollow-compact-patch4");
     let from_png = json_lines(
         &Command::new(plyfollow_bin())
             .args(["estimate", "--json", "--model"])
