@@ -94,8 +94,8 @@ impl Default for LimitParams {
 /// and one that waits past the next command's arrival is never written (SIL, the wall-clock
 /// demo's turn: 40 ms without a write, the block in force ran out and the robot got a mode-0
 /// stop, two or three times a run). With 10 % in hand each block needs 0.9 of its period, so a
-/// late one catches up within a few; the limits every command keeps are then 0.9 of the
-/// configured ones, which the property tests check as the configured ones.
+/// late one catches up within a few. Every change of command keeps 0.9 of the configured
+/// limits (the core's property tests check that share, not only the limits).
 pub const ACCELERATION_SHARE: f64 = 0.9;
 
 impl LimitParams {

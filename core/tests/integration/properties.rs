@@ -8,6 +8,7 @@
 //! carry joints whose forward kinematics is the pose, now and then joints off the pose).
 #![allow(clippy::unwrap_used)]
 
+use plyfollow_core::params::ACCELERATION_SHARE;
 use plyfollow_core::{Aabb, KeepOut, KinematicParams, RobotModel, WorkspaceParams};
 use plyfollow_core::{
     Controller, Deformation, Duration, Estimate, Event, FaultCause, FilterKind, HoldReason, Instant, Law, LinAng, Mode, Operator, Params,
@@ -473,7 +474,9 @@ fn check(p: &Params, inputs: &[Input]) -> Result<(Vec<TickOutput>, Vec<Event>, C
             );
         }
         // 3. Acceleration limits on every change, stops included, unless the robot has
-        //    already stopped by itself; then the command is zero at once.
+        //    already stopped by itself; then the command is zero at once. The core keeps
+        //    ACCELERATION_SHARE of them (the slack the bridge's guard needs to write every
+        //    command in time), so that is what is checked.
         let halted = robot.is_some_and(|(_, h)| h);
         if halted {
             prop_assert!(cmd.is_zero(), "robot reports a stop but the command is {cmd:?}");
@@ -482,11 +485,11 @@ fn check(p: &Params, inputs: &[Input]) -> Result<(Vec<TickOutput>, Vec<Event>, C
             let dl = norm(&core::array::from_fn(|i| cmd.linear[i] - prev_cmd.linear[i]));
             let da = norm(&core::array::from_fn(|i| cmd.angular[i] - prev_cmd.angular[i]));
             prop_assert!(
-                dl <= l.linear_acceleration * dt * (1.0 + TOL) + 1e-15,
+                dl <= ACCELERATION_SHARE * l.linear_acceleration * dt * (1.0 + TOL) + 1e-15,
                 "linear change {dl} in {dt} s"
             );
             prop_assert!(
-                da <= l.angular_acceleration * dt * (1.0 + TOL) + 1e-15,
+                da <= ACCELERATION_SHARE * l.angular_acceleration * dt * (1.0 + TOL) + 1e-15,
                 "angular change {da} in {dt} s"
             );
         }
