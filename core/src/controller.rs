@@ -15,7 +15,7 @@ use crate::filter::ErrorFilter;
 use crate::history::PoseHistory;
 use crate::kinematics::{KinematicLimit, Kinematics};
 use crate::limits::{Twist, limit_acceleration, limit_speed};
-use crate::params::{ACCELERATION_SHARE, Law, LimitParams, ParamError, Params};
+use crate::params::{Law, LimitParams, ParamError, Params};
 use crate::predict::{FeedforwardGate, GraspTracker, OscillationGuard};
 use crate::time::{Duration, Instant};
 use crate::workspace::{Boundary, Workspace};
@@ -583,8 +583,7 @@ pub struct Controller {
     tracker: GraspTracker,
     /// Fades the feedforward on an axis where it oscillates.
     guard: OscillationGuard,
-    /// `params.limits` with [`ACCELERATION_SHARE`] of their accelerations: what the commands are
-    /// shaped with (speeds in full).
+    /// `params.limits` shaped ([`LimitParams::shaped`]): what the commands are shaped with.
     shaping: LimitParams,
     /// The feedforward's dead band, with its start threshold.
     ff_gate: FeedforwardGate,
@@ -607,14 +606,6 @@ pub struct Controller {
     stats: Stats,
 }
 
-fn shaping_limits(l: &LimitParams) -> LimitParams {
-    LimitParams {
-        linear_acceleration: l.linear_acceleration * ACCELERATION_SHARE,
-        angular_acceleration: l.angular_acceleration * ACCELERATION_SHARE,
-        ..*l
-    }
-}
-
 fn plausible(p: &PoseVec) -> bool {
     p.is_finite()
         && p.translation
@@ -627,6 +618,7 @@ impl Controller {
     /// A controller in [`Mode::Disabled`], after [`Params::validate`].
     pub fn new(params: Params) -> Result<Self, ParamError> {
         params.validate()?;
+        let shaping = params.limits.shaped();
         Ok(Controller {
             params,
             flange_to_r: params.flange_to_r.to_isometry(),
@@ -637,19 +629,15 @@ impl Controller {
             filter: ErrorFilter::new(&params.filter, params.control_period_us.as_secs_f64()),
             tracker: GraspTracker::new(params.predictive, params.watchdog.hold_after_us),
             guard: OscillationGuard::new(),
-            shaping: shaping_limits(&params.limits),
+            shaping,
             ff_gate: FeedforwardGate::new(),
             history: PoseHistory::new(),
             workspace: Workspace::new(
                 params.workspace,
-                shaping_limits(&params.limits).linear_acceleration,
+                shaping.linear_acceleration,
                 params.control_period_us.as_secs_f64(),
             ),
-            kinematics: Kinematics::new(
-                &params.kinematics,
-                &shaping_limits(&params.limits),
-                params.control_period_us.as_secs_f64(),
-            ),
+            kinematics: Kinematics::new(&params.kinematics, &shaping, params.control_period_us.as_secs_f64()),
             joints: None,
             joints_invalid: false,
             robot: None,

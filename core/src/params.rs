@@ -99,6 +99,16 @@ impl Default for LimitParams {
 pub const ACCELERATION_SHARE: f64 = 0.9;
 
 impl LimitParams {
+    /// These limits with [`ACCELERATION_SHARE`] of their accelerations (speeds in full): what the
+    /// core shapes its commands with.
+    pub fn shaped(&self) -> LimitParams {
+        LimitParams {
+            linear_acceleration: self.linear_acceleration * ACCELERATION_SHARE,
+            angular_acceleration: self.angular_acceleration * ACCELERATION_SHARE,
+            ..*self
+        }
+    }
+
     /// The longest controlled stop from any admissible command at these accelerations, in seconds:
     /// `max(linear_speed / linear_acceleration, angular_speed / angular_acceleration)`.
     pub fn stop_time_s(&self) -> f64 {

@@ -10,13 +10,12 @@
 //! The bounds are written from the configuration, not measured: the time until the fault is
 //! detected (a watchdog, a validity, a timeout of the configuration, or one camera frame's
 //! way through perception) plus the deceleration from the speed the robot had at the core's
-//! braking (`speed / (ACCELERATION_SHARE · linear_acceleration)`, the same for angular; the
+//! braking (`speed / linear_acceleration` of `LimitParams::shaped`, the same for angular; the
 //! bridge's and the follower's own stops brake harder), plus [`MARGIN_S`].
 
 use std::fmt::Write as _;
 use std::path::PathBuf;
 
-use plyfollow_core::params::ACCELERATION_SHARE;
 use plyfollow_core::{Deformation, Mode};
 use plyfollow_io::OperatorCommand;
 use plyfollow_world::ur::Fault;
@@ -497,11 +496,8 @@ pub fn episode(cell: &mut VirtualCell, case: &Case, seed: u64) -> Result<Outcome
         top_rate,
         accel: (lin, ang),
     } = stop_of(cell.robot_trace(), at);
-    let (a_lin, a_ang) = (
-        ACCELERATION_SHARE * l.linear_acceleration,
-        ACCELERATION_SHARE * l.angular_acceleration,
-    );
-    let bound_s = detect_s(cell, case.detect).map(|d| d + top_speed / a_lin + top_rate / a_ang + MARGIN_S);
+    let a = l.shaped();
+    let bound_s = detect_s(cell, case.detect).map(|d| d + top_speed / a.linear_acceleration + top_rate / a.angular_acceleration + MARGIN_S);
     let stop_s = if case.detect == Detect::NoStop {
         None
     } else {

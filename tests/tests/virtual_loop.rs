@@ -356,24 +356,12 @@ fn the_predictive_law_keeps_the_ply_close_with_the_shipped_cnn_in_virtual_time()
     let results: Vec<_> = std::thread::scope(|s| {
         let handles: Vec<_> = cases
             .iter()
-            .map(|&(name, material, p95, max, rz, seed)| {
-                s.spawn(move || {
-                    (
-                        name,
-                        material,
-                        p95,
-                        max,
-                        rz,
-                        seed,
-                        run_with_cnn(name, Law::Predictive, material, seed),
-                    )
-                })
-            })
+            .map(|&(name, material, .., seed)| s.spawn(move || run_with_cnn(name, Law::Predictive, material, seed)))
             .collect();
         handles.into_iter().map(|h| h.join().unwrap()).collect()
     });
     let mut failures = Vec::new();
-    for (name, material, p95, max, rz_p95, seed, (s, r, segments, reference, band)) in results {
+    for (&(name, material, p95, max, rz_p95, seed), (s, r, segments, reference, band)) in cases.iter().zip(results) {
         let name = format!("{name} ({}, seed {seed})", material.unwrap_or("prepreg"));
         eprint!("{}", s.to_text());
         if !s.faults.is_empty() || s.time_holding_s > 0.5 {
